@@ -1,0 +1,381 @@
+"""Scenario files: TOML loaded once into frozen, validated dataclasses.
+
+A scenario describes one experiment end to end: the truth plant (the rig the
+emulator plays), the drives and encoder, the loop rate and command delay, the
+reference, disturbance events and the controller design. Scenarios ship inside
+the package (``--scenario paper``) or come from a file path; a file may name a
+``base`` scenario and override only the keys it gives.
+
+Everything is validated here, at the edge, so that the pure core never sees an
+out-of-range value. An invalid file raises :class:`~dadhil.errors.ConfigError`
+whose message names the file, the key, the value and what is allowed. Unknown
+keys are errors too: a typo must not silently fall back to a default.
+
+Units are SI and named in the key (``_s``, ``_nm``, ``_rad``...). Torques are
+motor-side unless the key says ``load``; angles are load-side.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, get_type_hints
+
+from dadhil.errors import ConfigError
+
+INF = math.inf
+
+
+def _rng(lo: float = -INF, hi: float = INF, *, lo_open: bool = False, hi_open: bool = False):
+    """Field metadata: the allowed closed (or open) interval of a number."""
+    return {"range": (lo, hi, lo_open, hi_open)}
+
+
+def _choices(*options: str):
+    return {"choices": options}
+
+
+def _num(default: float, lo: float = -INF, hi: float = INF, **kw: bool) -> Any:
+    return field(default=default, metadata=_rng(lo, hi, **kw))
+
+
+def _pos(default: float) -> Any:
+    """A strictly positive number."""
+    return _num(default, 0.0, INF, lo_open=True)
+
+
+def _nonneg(default: float) -> Any:
+    return _num(default, 0.0, INF)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Truth plant, load side, SI (DESIGN.md section 2).
+
+    The pendulum's inertia about the pivot is ``load_inertia_kg_m2 +
+    mass_kg * com_distance_m**2`` (gear, shaft and rod, plus the bob as a point
+    mass); gravity acts as ``mass_kg * gravity_m_s2 * com_distance_m * sin(theta)``.
+    """
+
+    orientation: str = field(default="inverted", metadata=_choices("inverted", "hanging"))
+    mass_kg: float = _nonneg(0.2)
+    com_distance_m: float = _nonneg(0.25)
+    load_inertia_kg_m2: float = _pos(0.02)
+    load_viscous_nms: float = _nonneg(0.002)
+    gravity_m_s2: float = _num(9.81, 0.0, 100.0)
+    gear_ratio: float = _pos(10.0)
+    backlash_half_gap_rad: float = _num(0.02, 0.0, 0.5)
+    mesh_stiffness_nm_rad: float = _pos(2000.0)
+    mesh_damping_nms_rad: float = _nonneg(0.5)
+    motor_inertia_kg_m2: float = _pos(2e-5)
+    motor_viscous_nms: float = _nonneg(1e-5)
+    preload_friction_s_rad: float = _nonneg(0.01)
+    initial_angle_rad: float = _num(0.1, -math.pi, math.pi)
+    initial_velocity_rad_s: float = _num(0.0, -100.0, 100.0)
+    step_s: float = _num(1e-4, 1e-6, 1e-3)
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    """What the drive firmware enforces whatever it is commanded (motor side)."""
+
+    current_lag_s: float = _num(5e-4, 0.0, 0.1)
+    torque_limit_nm: float = _pos(0.5)
+    slew_limit_nm_s: float = _pos(2000.0)
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    counts_per_rev: int = field(default=16384, metadata=_rng(16, 2**31))
+    noise_rad: float = _num(0.0, 0.0, 0.1)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = _num(1000.0, 10.0, 20000.0)
+    command_delay_s: float = _num(0.001, 0.0, 0.1)
+
+
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """r(t) = offset + amplitude * shape(t - start), zero before ``start_s``.
+
+    ``sine``: sin(2 pi f t); ``step``: 1 from ``start_s`` on; ``constant``: offset only.
+    """
+
+    kind: str = field(default="sine", metadata=_choices("sine", "step", "constant"))
+    amplitude_rad: float = _num(0.5, -math.pi, math.pi)
+    frequency_hz: float = _num(0.5, 0.0, 50.0)
+    offset_rad: float = _num(0.0, -math.pi, math.pi)
+    start_s: float = _nonneg(0.0)
+
+
+@dataclass(frozen=True)
+class DisturbanceEvent:
+    """An unknown load-torque step (load side, N m) applied at ``time_s``."""
+
+    kind: str = field(default="load_step", metadata=_choices("load_step"))
+    time_s: float = _nonneg(5.0)
+    torque_nm: float = _num(0.2, -10.0, 10.0)
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Design choices of the controller (DESIGN.md section 1).
+
+    Poles are continuous-time (rad/s) and are mapped to z = exp(p T) at the
+    loop rate. ``regulator_poles`` places the two poles of the pendulum state;
+    the one-cycle delay state gets ``delay_pole``. ``model = "paper"`` lumps
+    gravity into the disturbance d as the paper does; ``"linearized"`` puts the
+    linearized gravity stiffness into A and leaves only its nonlinear remainder
+    and the load to the observer.
+    """
+
+    drive: str = field(default="dual", metadata=_choices("dual", "single"))
+    observer: str = field(default="luenberger", metadata=_choices("luenberger", "kalman", "none"))
+    law: str = field(default="regulator", metadata=_choices("regulator", "pid"))
+    model: str = field(default="paper", metadata=_choices("paper", "linearized"))
+    gain_design: str = field(default="place", metadata=_choices("place", "lqr"))
+    bias_nm: float = _num(0.05, 0.0, 10.0)
+    regulator_poles: tuple[float, ...] = (-20.0, -22.0)
+    delay_pole: float = _num(-300.0, -1e5, 0.0, hi_open=True)
+    observer_poles: tuple[float, ...] = (-60.0, -65.0, -70.0, -75.0)
+    lqr_state_weights: tuple[float, ...] = (1e4, 1.0)
+    lqr_input_weight: float = _pos(1.0)
+    kalman_disturbance_psd: float = _pos(1.0)
+    kalman_accel_psd: float = _nonneg(0.0)
+    kalman_settle_tol: float = _num(1e-6, 0.0, 1.0, lo_open=True)
+    pid_bandwidth_rad_s: float = _num(0.0, 0.0, 1e4)
+    pid_derivative_filter_rad_s: float = _pos(300.0)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    description: str
+    duration_s: float
+    seed: int
+    plant: PlantConfig
+    drive: DriveConfig
+    encoder: EncoderConfig
+    loop: LoopConfig
+    reference: ReferenceConfig
+    disturbances: tuple[DisturbanceEvent, ...]
+    controller: ControllerConfig
+    best: dict[str, Any]
+    source: str
+
+    def with_controller(self, **changes: Any) -> Scenario:
+        """A copy with controller fields replaced (validated like a file)."""
+        merged = {**_as_table(self.controller), **changes}
+        ctrl = _build(ControllerConfig, merged, self.source, "controller")
+        return dataclasses.replace(self, controller=ctrl)
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.loop.rate_hz
+
+
+_SECTIONS: dict[str, type] = {
+    "plant": PlantConfig,
+    "drive": DriveConfig,
+    "encoder": EncoderConfig,
+    "loop": LoopConfig,
+    "reference": ReferenceConfig,
+    "controller": ControllerConfig,
+}
+_TOP_KEYS = {"name", "description", "duration_s", "seed", "base", "disturbance", "best"}
+
+
+def _as_table(obj: Any) -> dict[str, Any]:
+    return {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+
+
+def _check_value(cls: type, f: dataclasses.Field[Any], hint: Any, value: Any, where: str) -> Any:
+    key = f"{where}.{f.name}"
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{key} = {value!r}: expected a number")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"{key} = {value!r}: must be finite")
+    elif hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{key} = {value!r}: expected an integer")
+    elif hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} = {value!r}: expected a string")
+    elif hint == tuple[float, ...]:
+        if not isinstance(value, list | tuple) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            for v in value
+        ):
+            raise ConfigError(f"{key} = {value!r}: expected a list of numbers")
+        value = tuple(float(v) for v in value)
+    rng = f.metadata.get("range")
+    if rng is not None:
+        lo, hi, lo_open, hi_open = rng
+        bad = value < lo or value > hi or (lo_open and value == lo) or (hi_open and value == hi)
+        if bad:
+            left = "(" if lo_open else "["
+            right = ")" if hi_open else "]"
+            raise ConfigError(f"{key} = {value!r}: out of range, allowed {left}{lo:g}, {hi:g}{right}")
+    choices = f.metadata.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{key} = {value!r}: must be one of {', '.join(choices)}")
+    return value
+
+
+def _build(cls: type, table: Any, source: str, where: str) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{source}: [{where}] must be a table")
+    hints = get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(table) - set(fields))
+    if unknown:
+        raise ConfigError(
+            f"{source}: unknown key {where}.{unknown[0]} (allowed: {', '.join(sorted(fields))})"
+        )
+    values: dict[str, Any] = {}
+    for name, value in table.items():
+        try:
+            values[name] = _check_value(cls, fields[name], hints[name], value, where)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+    return cls(**values)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped inside the package."""
+    root = resources.files("dadhil.scenarios")
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def _read_raw(name_or_path: str, seen: tuple[str, ...] = ()) -> tuple[dict[str, Any], str]:
+    path = Path(name_or_path)
+    if name_or_path.endswith(".toml") or path.exists():
+        source = str(path)
+        try:
+            text = path.read_text(encoding="utf-8")
+        except OSError as exc:
+            raise ConfigError(f"{source}: cannot read scenario file ({exc.strerror})") from None
+    else:
+        names = builtin_scenarios()
+        if name_or_path not in names:
+            raise ConfigError(
+                f"unknown scenario {name_or_path!r}: not a file, and not one of {', '.join(names)}"
+            )
+        source = f"scenario:{name_or_path}"
+        text = (resources.files("dadhil.scenarios") / f"{name_or_path}.toml").read_text("utf-8")
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{source}: invalid TOML ({exc})") from None
+    base = raw.pop("base", None)
+    if base is not None:
+        if not isinstance(base, str):
+            raise ConfigError(f"{source}: base = {base!r}: expected a scenario name")
+        if base in seen:
+            raise ConfigError(f"{source}: base = {base!r}: scenarios inherit in a circle")
+        parent, _ = _read_raw(base, (*seen, base))
+        parent.pop("name", None)
+        raw = _merge(parent, raw)
+    return raw, source
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    """Load a packaged scenario by name, or a scenario file by path."""
+    raw, source = _read_raw(name_or_path)
+    unknown = sorted(set(raw) - _TOP_KEYS - set(_SECTIONS))
+    if unknown:
+        allowed = ", ".join(sorted(_TOP_KEYS - {"base"} | set(_SECTIONS)))
+        raise ConfigError(f"{source}: unknown key {unknown[0]} (allowed: {allowed})")
+    sections = {key: _build(cls, raw.get(key, {}), source, key) for key, cls in _SECTIONS.items()}
+    events_raw = raw.get("disturbance", [])
+    if not isinstance(events_raw, list):
+        raise ConfigError(f"{source}: disturbance must be an array of tables ([[disturbance]])")
+    events = tuple(
+        _build(DisturbanceEvent, ev, source, f"disturbance[{i}]") for i, ev in enumerate(events_raw)
+    )
+    duration = raw.get("duration_s", 10.0)
+    if isinstance(duration, bool) or not isinstance(duration, int | float) or not (
+        0.0 < duration <= 3600.0
+    ):
+        raise ConfigError(f"{source}: duration_s = {duration!r}: expected a number in (0, 3600]")
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ConfigError(f"{source}: seed = {seed!r}: expected a non-negative integer")
+    best = raw.get("best", {})
+    if not isinstance(best, dict):
+        raise ConfigError(f"{source}: [best] must be a table of controller keys")
+    scenario = Scenario(
+        name=str(raw.get("name", Path(name_or_path).stem)),
+        description=str(raw.get("description", "")),
+        duration_s=float(duration),
+        seed=seed,
+        disturbances=tuple(sorted(events, key=lambda e: e.time_s)),
+        best=dict(best),
+        source=source,
+        **sections,
+    )
+    _check_consistency(scenario)
+    if best:
+        scenario.with_controller(**best)  # validate [best] now, not at compare time
+    return scenario
+
+
+def _check_consistency(s: Scenario) -> None:
+    """Cross-field rules no single field can state."""
+    c = s.controller
+    if c.drive == "dual" and c.bias_nm >= s.drive.torque_limit_nm:
+        raise ConfigError(
+            f"{s.source}: controller.bias_nm = {c.bias_nm:g}: must be below "
+            f"drive.torque_limit_nm = {s.drive.torque_limit_nm:g}, or no net torque is left"
+        )
+    if c.drive == "dual" and c.bias_nm <= 0.0:
+        raise ConfigError(f"{s.source}: controller.bias_nm must be > 0 for the dual drive")
+    if len(c.regulator_poles) != 2 or any(p >= 0 for p in c.regulator_poles):
+        raise ConfigError(
+            f"{s.source}: controller.regulator_poles = {list(c.regulator_poles)}: "
+            "expected two negative numbers (rad/s)"
+        )
+    if len(c.observer_poles) != 4 or any(p >= 0 for p in c.observer_poles):
+        raise ConfigError(
+            f"{s.source}: controller.observer_poles = {list(c.observer_poles)}: "
+            "expected four negative numbers (rad/s)"
+        )
+    if len(c.lqr_state_weights) != 2 or any(w < 0 for w in c.lqr_state_weights):
+        raise ConfigError(
+            f"{s.source}: controller.lqr_state_weights: expected two non-negative numbers"
+        )
+    period = 1.0 / s.loop.rate_hz
+    if period < 2 * s.plant.step_s * 0.999:
+        raise ConfigError(
+            f"{s.source}: loop.rate_hz = {s.loop.rate_hz:g}: the control period must be at "
+            f"least two plant steps (plant.step_s = {s.plant.step_s:g})"
+        )
+    ratio = period / s.plant.step_s
+    if abs(ratio - round(ratio)) > 1e-6:
+        raise ConfigError(
+            f"{s.source}: loop period {period:g} s is not a whole number of plant steps "
+            f"(plant.step_s = {s.plant.step_s:g})"
+        )
+    if s.loop.command_delay_s > period * (1 + 1e-9):
+        raise ConfigError(
+            f"{s.source}: loop.command_delay_s = {s.loop.command_delay_s:g}: at most one "
+            f"control period ({period:g} s) is supported by the delay-aware design"
+        )

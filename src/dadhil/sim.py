@@ -1,0 +1,156 @@
+"""Offline closed-loop simulation: the truth plant at its own step, the controller at the loop rate.
+
+The plant (``firmware_sim.plant.advance``, the emulator's own step function)
+runs at ``plant.step_s`` (10 kHz by default); the controller object is the one
+the real-time loop uses, stepped once per control period with the quantized
+(and optionally noisy) encoder reading of that instant. A command computed at
+t_k reaches the drives at t_k + ``loop.command_delay_s``, to the plant step.
+Load-torque events take effect at the first control period at or after their
+time. The run is deterministic for a given scenario and seed.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dadhil.config import Scenario
+from dadhil.controller import Controller, build_controller
+from dadhil.encoder import quantize
+from dadhil.metrics import tracking_metrics
+from firmware_sim.plant import S, advance, initial_state, plant_params
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class SimResult:
+    scenario: Scenario
+    t: FloatArray
+    theta: FloatArray  # true load angle at each sample
+    reference: FloatArray
+    error: FloatArray  # theta - r (truth)
+    u: FloatArray  # net command, N m motor side
+    tau1: FloatArray
+    tau2: FloatArray
+    disturbance: FloatArray  # observer's d estimate (0 without one)
+    gap_crossings: tuple[int, int]
+    wall_s: float
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.scenario.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+    def summary(self) -> dict[str, Any]:
+        c = self.scenario.controller
+        return {
+            "scenario": self.scenario.name,
+            "drive": c.drive,
+            "observer": c.observer if c.law == "regulator" else "none",
+            "law": c.law,
+            **self.metrics,
+            "gap_crossings_per_mesh": list(self.gap_crossings),
+            "realtime_factor": self.realtime_factor,
+            "duration_s": self.scenario.duration_s,
+            "seed": self.scenario.seed,
+        }
+
+
+def load_torque_schedule(scenario: Scenario, t: FloatArray) -> FloatArray:
+    """External load torque (load side, N m) at each sample time."""
+    load = np.zeros_like(t)
+    for ev in scenario.disturbances:
+        load[t >= ev.time_s - 1e-12] += ev.torque_nm
+    return load
+
+
+def simulate(
+    scenario: Scenario,
+    controller: Controller | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> SimResult:
+    """Run the scenario's closed loop and return the sampled trajectory and metrics."""
+    ctrl = controller if controller is not None else build_controller(scenario)
+    ctrl.reset()
+    period = scenario.period_s
+    dt = scenario.plant.step_s
+    n_sub = round(period / dt)
+    delay_steps = min(n_sub, round(scenario.loop.command_delay_s / dt))
+    n = round(scenario.duration_s / period)
+    params = plant_params(scenario.plant, scenario.drive)
+    dual = scenario.controller.drive == "dual"
+    x = initial_state(scenario.plant, scenario.drive, scenario.controller.bias_nm if dual else 0.0)
+    advance(x.copy(), params, 0.0, 0.0, 0.0, 1)  # compile (or load the cache) before timing
+
+    t = np.arange(n) * period
+    load = load_torque_schedule(scenario, t)
+    cpr = scenario.encoder.counts_per_rev
+    noise_sd = scenario.encoder.noise_rad
+    rng = np.random.default_rng(scenario.seed)
+    noise = rng.normal(0.0, noise_sd, n) if noise_sd > 0 else np.zeros(n)
+    # Python lists: appending a float is cheaper than a numpy item assignment.
+    theta_l: list[float] = []
+    u_l: list[float] = []
+    tau1_l: list[float] = []
+    tau2_l: list[float] = []
+    dist_l: list[float] = []
+    prev1, prev2 = x[S.TAU1], x[S.TAU2]
+    rest = n_sub - delay_steps
+    tick = max(1, n // 100)
+    step = ctrl.step
+    start = time.perf_counter()
+    for k in range(n):
+        th = x[0]
+        cmd1, cmd2 = step(k * period, quantize(th + noise[k], cpr))
+        lk = load[k]
+        if delay_steps:
+            advance(x, params, prev1, prev2, lk, delay_steps)
+        if rest:
+            advance(x, params, cmd1, cmd2, lk, rest)
+        prev1, prev2 = cmd1, cmd2
+        theta_l.append(th)
+        u_l.append(ctrl.u)
+        tau1_l.append(cmd1)
+        tau2_l.append(cmd2)
+        dist_l.append(ctrl.disturbance)
+        if progress is not None and k % tick == 0:
+            progress(k / n)
+    wall = time.perf_counter() - start
+    if progress is not None:
+        progress(1.0)
+    theta = np.array(theta_l)
+    ref = np.array([ctrl.reference(tk)[0] for tk in t])  # type: ignore[attr-defined]
+    u = np.array(u_l)
+    tau1 = np.array(tau1_l)
+    tau2 = np.array(tau2_l)
+    dist = np.array(dist_l)
+    err = theta - ref
+    crossings = (int(x[S.CROSS1]), int(x[S.CROSS2]))
+    result = SimResult(
+        scenario=scenario,
+        t=t,
+        theta=theta,
+        reference=ref,
+        error=err,
+        u=u,
+        tau1=tau1,
+        tau2=tau2,
+        disturbance=dist,
+        gap_crossings=crossings,
+        wall_s=wall,
+    )
+    amplitude = abs(scenario.reference.amplitude_rad) if scenario.reference.kind != "constant" else 0.0
+    result.metrics = tracking_metrics(
+        t,
+        err,
+        reference_amplitude=amplitude,
+        events=[ev.time_s for ev in scenario.disturbances],
+        gap_crossings=sum(crossings),
+    )
+    return result
