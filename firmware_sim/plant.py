@@ -24,13 +24,15 @@ the pure-Python version of the same function runs when numba is disabled
 from __future__ import annotations
 
 import math
+from typing import Any
+
 import numba
 import numpy as np
 from numpy.typing import NDArray
 
 from dadhil.config import DriveConfig, PlantConfig
 
-FloatArray = NDArray[np.float64]
+FloatArray = NDArray[Any]
 
 
 class S:
@@ -227,7 +229,9 @@ def advance(x: FloatArray, p: FloatArray, cmd1: float, cmd2: float, load: float,
         if lag <= 0.0:
             t1 = sp1
             t2 = sp2
-        a0, a1, a2, a3, a4, a5, a6, a7 = _deriv(th, om, th1, om1, th2, om2, t1, t2, sp1, sp2, load, p)
+        a0, a1, a2, a3, a4, a5, a6, a7 = _deriv(
+            th, om, th1, om1, th2, om2, t1, t2, sp1, sp2, load, p
+        )
         b0, b1, b2, b3, b4, b5, b6, b7 = _deriv(
             th + h2 * a0, om + h2 * a1, th1 + h2 * a2, om1 + h2 * a3,
             th2 + h2 * a4, om2 + h2 * a5, t1 + h2 * a6, t2 + h2 * a7, sp1, sp2, load, p,

@@ -223,7 +223,9 @@ def _check_value(cls: type, f: dataclasses.Field[Any], hint: Any, value: Any, wh
         if bad:
             left = "(" if lo_open else "["
             right = ")" if hi_open else "]"
-            raise ConfigError(f"{key} = {value!r}: out of range, allowed {left}{lo:g}, {hi:g}{right}")
+            raise ConfigError(
+                f"{key} = {value!r}: out of range, allowed {left}{lo:g}, {hi:g}{right}"
+            )
     choices = f.metadata.get("choices")
     if choices is not None and value not in choices:
         raise ConfigError(f"{key} = {value!r}: must be one of {', '.join(choices)}")
@@ -312,8 +314,10 @@ def load_scenario(name_or_path: str) -> Scenario:
         _build(DisturbanceEvent, ev, source, f"disturbance[{i}]") for i, ev in enumerate(events_raw)
     )
     duration = raw.get("duration_s", 10.0)
-    if isinstance(duration, bool) or not isinstance(duration, int | float) or not (
-        0.0 < duration <= 3600.0
+    if (
+        isinstance(duration, bool)
+        or not isinstance(duration, int | float)
+        or not (0.0 < duration <= 3600.0)
     ):
         raise ConfigError(f"{source}: duration_s = {duration!r}: expected a number in (0, 3600]")
     seed = raw.get("seed", 0)

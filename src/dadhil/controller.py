@@ -195,7 +195,12 @@ class RegulatorController:
         innov = y - z[0]
         L = self._L
         if self._n == 4:
-            return [z[0] + L[0] * innov, z[1] + L[1] * innov, z[2] + L[2] * innov, z[3] + L[3] * innov]
+            return [
+                z[0] + L[0] * innov,
+                z[1] + L[1] * innov,
+                z[2] + L[2] * innov,
+                z[3] + L[3] * innov,
+            ]
         return [z[0] + L[0] * innov, z[1] + L[1] * innov]
 
     def _predict(self, z: list[float], u: float, u_prev: float) -> None:

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import control
 import numpy as np
@@ -56,7 +57,7 @@ from dadhil.config import ControllerConfig, PlantConfig, ReferenceConfig, Scenar
 from dadhil.encoder import quantization_variance
 from dadhil.errors import DesignError
 
-Matrix = NDArray[np.float64]
+Matrix = NDArray[Any]
 
 
 @dataclass(frozen=True)
@@ -131,11 +132,13 @@ def design_model(scenario: Scenario) -> DesignModel:
 
 def _check_shapes(**mats: tuple[Matrix, tuple[int | None, int | None]]) -> None:
     for name, (mat, shape) in mats.items():
-        if mat.ndim != 2 or any(want is not None and got != want for got, want in zip(mat.shape, shape, strict=True)):
+        if mat.ndim != 2 or any(
+            want is not None and got != want for got, want in zip(mat.shape, shape, strict=True)
+        ):
             raise DesignError(f"{name} has shape {mat.shape}, expected {shape}")
 
 
-def transmission_zeros(A: Matrix, B: Matrix, C: Matrix) -> NDArray[np.complex128]:
+def transmission_zeros(A: Matrix, B: Matrix, C: Matrix) -> NDArray[Any]:
     """Finite invariant zeros of (A, B, C, 0): where the Rosenbrock pencil drops rank."""
     n, m, p = A.shape[0], B.shape[1], C.shape[0]
     if m != p:
@@ -233,7 +236,9 @@ class DiscreteModel:
     delay: float
 
 
-def discretize(A: Matrix, B: Matrix, P: Matrix, S: Matrix, period: float, delay: float) -> DiscreteModel:
+def discretize(
+    A: Matrix, B: Matrix, P: Matrix, S: Matrix, period: float, delay: float
+) -> DiscreteModel:
     """Discretize x' = A x + B u(t - tau) + P w, w' = S w at period T (0 <= tau <= T)."""
     if not 0.0 <= delay <= period * (1 + 1e-12):
         raise DesignError(f"command delay {delay:g} s must lie in [0, T = {period:g} s]")
@@ -286,7 +291,7 @@ def _observable(A: Matrix, C: Matrix) -> bool:
     return bool(np.linalg.matrix_rank(obs, tol=1e-12 * max(1.0, np.max(np.abs(obs)))) == A.shape[0])
 
 
-def _place(A: Matrix, B: Matrix, poles: NDArray[np.complex128], what: str) -> Matrix:
+def _place(A: Matrix, B: Matrix, poles: NDArray[Any], what: str) -> Matrix:
     try:
         return np.asarray(control.place(A, B, poles), dtype=float)
     except Exception as exc:  # python-control raises ValueError and friends
@@ -308,7 +313,7 @@ class ObserverDesign:
     B1: Matrix
     Cz: Matrix
     L: Matrix
-    poles_z: NDArray[np.complex128]
+    poles_z: NDArray[Any]
     Qd: Matrix | None = None  # Kalman: discrete process noise covariance
     R: float | None = None  # Kalman: measurement variance, rad^2
     P_prior: Matrix | None = None  # Kalman: steady-state a priori covariance
@@ -327,7 +332,7 @@ class RegulatorDesign:
     francis: FrancisSolution  # discrete, on the delay-augmented state
     francis_continuous: FrancisSolution
     K: Matrix  # (1, n_a), u = K (xi - Pi w) + Gamma w
-    poles_z: NDArray[np.complex128]  # eig(A_a + B_a K)
+    poles_z: NDArray[Any]  # eig(A_a + B_a K)
     observer: ObserverDesign
     u_max: float  # net torque the allocation can deliver, N m (motor side)
     period: float
@@ -361,7 +366,9 @@ def _van_loan(Ac: Matrix, Qc: Matrix, period: float) -> Matrix:
     return np.asarray(0.5 * (qd + qd.T))
 
 
-def observer_design(model: DesignModel, scenario: Scenario, kind: str | None = None) -> ObserverDesign:
+def observer_design(
+    model: DesignModel, scenario: Scenario, kind: str | None = None
+) -> ObserverDesign:
     """The augmented disturbance observer (or a plain state estimator for ``none``)."""
     ctrl = scenario.controller
     kind = kind or ctrl.observer
@@ -379,7 +386,9 @@ def observer_design(model: DesignModel, scenario: Scenario, kind: str | None = N
         Bc = np.vstack([model.B, np.zeros((2, 1))])
         Cc = np.hstack([model.C, np.zeros((1, 2))])
         poles = ctrl.observer_poles
-    dm = discretize(Ac, Bc, np.zeros((Ac.shape[0], 1)), np.zeros((1, 1)), period, scenario.loop.command_delay_s)
+    dm = discretize(
+        Ac, Bc, np.zeros((Ac.shape[0], 1)), np.zeros((1, 1)), period, scenario.loop.command_delay_s
+    )
     Az, B0, B1 = dm.Ad, dm.B0, dm.B1
     CA = Cc @ Az
     if not _observable(Az, CA):
@@ -414,9 +423,11 @@ def design_regulator(scenario: Scenario) -> RegulatorDesign:
     """Full design for ``law = "regulator"``: Francis, K, observer, torque limit."""
     model = design_model(scenario)
     period = scenario.period_s
-    francis_c = solve_francis(model.A, model.B, model.P, model.C, model.Q, model.S)
     dm = discretize(model.A, model.B, model.P, model.S, period, scenario.loop.command_delay_s)
     Aa, Ba, Pa, Ca = delay_augmented(dm, model.C)
+    if not _stabilizable(Aa, Ba):
+        raise DesignError("(A, B) is not stabilizable: the regulator cannot be designed")
+    francis_c = solve_francis(model.A, model.B, model.P, model.C, model.Q, model.S)
     francis_d = solve_francis(Aa, Ba, Pa, Ca, model.Q, dm.Sd)
     K = regulator_gain(Aa, Ba, scenario.controller, period, with_delay=Aa.shape[0] == 3)
     poles_z = np.linalg.eigvals(Aa + Ba @ K)

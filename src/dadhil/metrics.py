@@ -48,7 +48,9 @@ def _time_inside_for_good(t: np.ndarray, e: np.ndarray, band: float) -> float | 
     return float(t[last + 1])
 
 
-def settling_time(t: ArrayLike, e: ArrayLike, band: float, until: float | None = None) -> float | None:
+def settling_time(
+    t: ArrayLike, e: ArrayLike, band: float, until: float | None = None
+) -> float | None:
     ta, ea = np.asarray(t, dtype=float), np.asarray(e, dtype=float)
     mask = ta < until if until is not None else np.ones(ta.shape, dtype=bool)
     if not mask.any():

@@ -25,7 +25,7 @@ from dadhil.encoder import quantize
 from dadhil.metrics import tracking_metrics
 from firmware_sim.plant import S, advance, initial_state, plant_params
 
-FloatArray = NDArray[np.float64]
+FloatArray = NDArray[Any]
 
 
 @dataclass
@@ -145,7 +145,9 @@ def simulate(
         gap_crossings=crossings,
         wall_s=wall,
     )
-    amplitude = abs(scenario.reference.amplitude_rad) if scenario.reference.kind != "constant" else 0.0
+    amplitude = (
+        abs(scenario.reference.amplitude_rad) if scenario.reference.kind != "constant" else 0.0
+    )
     result.metrics = tracking_metrics(
         t,
         err,

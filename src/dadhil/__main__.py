@@ -1,0 +1,3 @@
+from dadhil.cli import main
+
+raise SystemExit(main())

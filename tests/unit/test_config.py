@@ -1,0 +1,93 @@
+"""Scenario files: packaged names, file paths, inheritance and clear errors."""
+
+from __future__ import annotations
+
+import pytest
+
+from dadhil.config import builtin_scenarios, load_scenario
+from dadhil.errors import ConfigError
+
+
+def test_builtin_scenarios_load():
+    names = builtin_scenarios()
+    assert {"paper", "step", "hanging"} <= set(names)
+    for name in names:
+        sc = load_scenario(name)
+        assert sc.name == name
+        assert sc.duration_s > 0
+
+
+def test_paper_scenario_is_the_issue_one():
+    sc = load_scenario("paper")
+    assert sc.plant.orientation == "inverted"
+    assert sc.reference.kind == "sine"
+    assert sc.reference.amplitude_rad == 0.5 and sc.reference.frequency_hz == 0.5
+    assert sc.plant.initial_angle_rad == 0.1
+    assert [(e.time_s, e.torque_nm) for e in sc.disturbances] == [(5.0, 0.2)]
+    assert sc.duration_s == 10.0
+    # DESIGN.md defaults.
+    assert sc.plant.backlash_half_gap_rad == 0.02
+    assert sc.plant.mesh_stiffness_nm_rad == 2000.0
+    assert sc.encoder.counts_per_rev == 2**14
+
+
+def _write(tmp_path, text: str):
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def test_file_with_base_overrides_only_given_keys(tmp_path):
+    path = _write(
+        tmp_path, 'base = "paper"\nname = "mine"\n[plant]\nbacklash_half_gap_rad = 0.05\n'
+    )
+    sc = load_scenario(path)
+    assert sc.name == "mine"
+    assert sc.plant.backlash_half_gap_rad == 0.05
+    assert sc.plant.mesh_stiffness_nm_rad == 2000.0
+    assert sc.reference.amplitude_rad == 0.5
+
+
+@pytest.mark.parametrize(
+    ("text", "pattern"),
+    [
+        ("[plant]\nbacklash_gap = 0.1\n", r"unknown key plant\.backlash_gap"),
+        ("wobble = 1\n", r"unknown key wobble"),
+        ("[plant]\nmass_kg = 'heavy'\n", r"plant\.mass_kg = 'heavy': expected a number"),
+        (
+            "[encoder]\ncounts_per_rev = 1.5\n",
+            r"encoder\.counts_per_rev = 1\.5: expected an integer",
+        ),
+        ("[plant]\nmesh_stiffness_nm_rad = -5\n", r"mesh_stiffness_nm_rad = -5\.0: out of range"),
+        ("[plant]\norientation = 'sideways'\n", r"orientation = 'sideways': must be one of"),
+        ("[controller]\nbias_nm = 0.7\n", r"bias_nm = 0\.7: must be below drive\.torque_limit_nm"),
+        ("[controller]\nregulator_poles = [-1.0, 2.0]\n", r"regulator_poles"),
+        ("[loop]\ncommand_delay_s = 0.005\n", r"command_delay_s"),
+        ("[[disturbance]]\ntime_s = -1\n", r"disturbance\[0\]\.time_s = -1\.0: out of range"),
+        ("duration_s = 0\n", r"duration_s"),
+        ("[plant\n", r"invalid TOML"),
+        ('base = "nope"\n', r"unknown scenario 'nope'"),
+    ],
+)
+def test_bad_scenario_files_name_file_and_key(tmp_path, text, pattern):
+    path = _write(tmp_path, 'base = "paper"\n' + text if not text.startswith("base") else text)
+    with pytest.raises(ConfigError, match=pattern) as info:
+        load_scenario(path)
+    message = str(info.value)
+    assert "\n" not in message
+    if "unknown scenario" not in message:
+        assert path in message
+
+
+def test_missing_file_and_unknown_name():
+    with pytest.raises(ConfigError, match="cannot read scenario file"):
+        load_scenario("/nonexistent/x.toml")
+    with pytest.raises(ConfigError, match="unknown scenario 'nosuch'"):
+        load_scenario("nosuch")
+
+
+def test_with_controller_validates():
+    sc = load_scenario("paper")
+    assert sc.with_controller(drive="single").controller.drive == "single"
+    with pytest.raises(ConfigError, match="observer"):
+        sc.with_controller(observer="magic")
