@@ -134,7 +134,12 @@ def plot_compare(results: dict[str, tuple[Variant, SimResult]], path: Path) -> N
     axes[0].set_ylim(1e-5, 1.0)
     axes[0].legend(fontsize=8, loc="upper right")
     axes[0].set_title(f"{any_res.scenario.name}: tracking error, whole run")
-    axes[1].set_ylabel("theta - r [mrad]")
+    # Zoom on the designs that settle: the ones without an observer would flatten the rest.
+    settled = [r.metrics["rmse_steady_rad"] for _, r in results.values()]
+    small = [v for v in settled if v < band] or settled
+    lim = max(4.0 * max(small) * 1e3, 0.5)
+    axes[1].set_ylim(-lim, lim)
+    axes[1].set_ylabel("theta - r [mrad] (clipped)")
     axes[1].set_xlabel("t [s]")
     axes[1].set_title("second half (steady state; backlash shows here)")
     fig.tight_layout()

@@ -180,3 +180,14 @@ def test_pid_rule_places_rigid_poles(paper):
     roots = np.roots(poly)
     np.testing.assert_allclose(roots.real, -g.bandwidth, rtol=1e-3)
     assert g.bandwidth == pytest.approx(min(abs(p) for p in paper.controller.regulator_poles))
+
+
+def test_lqr_gain_is_stabilizing_and_optimal(paper):
+    import control
+
+    sc = paper.with_controller(gain_design="lqr", lqr_state_weights=(1e4, 1.0))
+    d = design_regulator(sc)
+    Aa, Ba, _, _ = delay_augmented(d.discrete, d.model.C)
+    assert np.max(np.abs(np.linalg.eigvals(Aa + Ba @ d.K))) < 1.0
+    K_ref, _, _ = control.dlqr(Aa, Ba, np.diag([1e4, 1.0, 0.0]), np.array([[1.0]]))
+    np.testing.assert_allclose(d.K, -np.asarray(K_ref), rtol=1e-9)
