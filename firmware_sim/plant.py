@@ -283,3 +283,31 @@ def energy(x: FloatArray, p: FloatArray) -> float:
         if excess > 0.0:
             potential += 0.5 * p[P.KS] * excess**2
     return float(kinetic + potential)
+
+
+class PeriodStepper:
+    """Advance the plant one control period at a time, with the command delay.
+
+    A command handed over at the start of a period reaches the drives
+    ``delay_steps`` plant steps later; until then the previous one acts. This
+    is the timing of the offline simulation and of the emulator's lockstep
+    mode, written once so the two agree to the bit.
+    """
+
+    def __init__(self, x: FloatArray, p: FloatArray, period_s: float, delay_s: float) -> None:
+        dt = float(p[P.DT])
+        self.x = x
+        self.p = p
+        self.n_sub = round(period_s / dt)
+        self.delay_steps = min(self.n_sub, round(delay_s / dt))
+        self.rest = self.n_sub - self.delay_steps
+        self.applied = (float(x[S.SP1]), float(x[S.SP2]))
+
+    def period(self, cmd1: float, cmd2: float, load: float) -> None:
+        x, p = self.x, self.p
+        if self.delay_steps:
+            prev1, prev2 = self.applied
+            advance(x, p, prev1, prev2, load, self.delay_steps)
+        if self.rest:
+            advance(x, p, cmd1, cmd2, load, self.rest)
+        self.applied = (cmd1, cmd2)

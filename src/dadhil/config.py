@@ -154,6 +154,56 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
+class EmulatorConfig:
+    """Drive firmware behaviour the emulator plays (DESIGN.md section 3)."""
+
+    boot_delay_s: float = _num(0.2, 0.0, 10.0)
+    command_watchdog_s: float = _num(0.05, 0.001, 10.0)
+    heartbeat_watchdog_s: float = _num(0.35, 0.01, 60.0)
+    max_counter_jump: int = field(default=3, metadata=_rng(1, 14))
+    timing: str = field(default="realtime", metadata=_choices("realtime", "lockstep"))
+
+
+FAULT_KINDS = (
+    "drop",  # message, probability: each frame of the message lost with that probability
+    "delay",  # message, delay_s (+ jitter_s uniform): frames sent late
+    "corrupt_crc",  # message, probability: CRC byte flipped
+    "counter_freeze",  # message, start_s, duration_s: the alive counter stops
+    "encoder_stuck",  # start_s, duration_s: position frozen
+    "encoder_noise",  # value (rad, standard deviation), from start_s for duration_s
+    "encoder_offset",  # value (rad), from start_s for duration_s
+    "drive_fault",  # drive (1|2), start_s, fault (a DBC fault bit name)
+    "backlash_growth",  # value (rad/s of half gap growth), from start_s
+    "bus_silence",  # start_s, duration_s: the emulator sends nothing
+)
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    """One injected fault (``[[fault]]`` tables); which fields matter depends on ``kind``.
+
+    Times are from the start of the run; ``duration_s = 0`` means until the end.
+    Random choices draw from the scenario seed, so a run is reproducible.
+    """
+
+    kind: str = field(default="drop", metadata=_choices(*FAULT_KINDS))
+    message: str = ""
+    probability: float = _num(0.0, 0.0, 1.0)
+    start_s: float = _nonneg(0.0)
+    duration_s: float = _nonneg(0.0)
+    delay_s: float = _num(0.0, 0.0, 10.0)
+    jitter_s: float = _num(0.0, 0.0, 10.0)
+    value: float = _num(0.0, -10.0, 10.0)
+    drive: int = field(default=1, metadata=_rng(1, 2))
+    fault: str = "INTERNAL"
+
+    def active(self, t: float) -> bool:
+        if t < self.start_s:
+            return False
+        return self.duration_s == 0.0 or t < self.start_s + self.duration_s
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     description: str
@@ -168,6 +218,8 @@ class Scenario:
     controller: ControllerConfig
     best: dict[str, Any]
     source: str
+    emulator: EmulatorConfig = EmulatorConfig()
+    faults: tuple[FaultConfig, ...] = ()
 
     def with_controller(self, **changes: Any) -> Scenario:
         """A copy with controller fields replaced (validated like a file)."""
@@ -187,8 +239,9 @@ _SECTIONS: dict[str, type] = {
     "loop": LoopConfig,
     "reference": ReferenceConfig,
     "controller": ControllerConfig,
+    "emulator": EmulatorConfig,
 }
-_TOP_KEYS = {"name", "description", "duration_s", "seed", "base", "disturbance", "best"}
+_TOP_KEYS = {"name", "description", "duration_s", "seed", "base", "disturbance", "best", "fault"}
 
 
 def _as_table(obj: Any) -> dict[str, Any]:
@@ -313,6 +366,14 @@ def load_scenario(name_or_path: str) -> Scenario:
     events = tuple(
         _build(DisturbanceEvent, ev, source, f"disturbance[{i}]") for i, ev in enumerate(events_raw)
     )
+    faults_raw = raw.get("fault", [])
+    if not isinstance(faults_raw, list):
+        raise ConfigError(f"{source}: fault must be an array of tables ([[fault]])")
+    faults = tuple(_build(FaultConfig, f, source, f"fault[{i}]") for i, f in enumerate(faults_raw))
+    for i, f in enumerate(faults):
+        needs_message = f.kind in ("drop", "delay", "corrupt_crc", "counter_freeze")
+        if needs_message and not f.message:
+            raise ConfigError(f"{source}: fault[{i}].message: kind {f.kind!r} needs a message name")
     duration = raw.get("duration_s", 10.0)
     if (
         isinstance(duration, bool)
@@ -334,6 +395,7 @@ def load_scenario(name_or_path: str) -> Scenario:
         disturbances=tuple(sorted(events, key=lambda e: e.time_s)),
         best=dict(best),
         source=source,
+        faults=faults,
         **sections,
     )
     _check_consistency(scenario)

@@ -23,7 +23,7 @@ from dadhil.config import Scenario
 from dadhil.controller import Controller, build_controller
 from dadhil.encoder import quantize
 from dadhil.metrics import tracking_metrics
-from firmware_sim.plant import S, advance, initial_state, plant_params
+from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
 
 FloatArray = NDArray[Any]
 
@@ -79,9 +79,6 @@ def simulate(
     ctrl = controller if controller is not None else build_controller(scenario)
     ctrl.reset()
     period = scenario.period_s
-    dt = scenario.plant.step_s
-    n_sub = round(period / dt)
-    delay_steps = min(n_sub, round(scenario.loop.command_delay_s / dt))
     n = round(scenario.duration_s / period)
     params = plant_params(scenario.plant, scenario.drive)
     dual = scenario.controller.drive == "dual"
@@ -100,20 +97,15 @@ def simulate(
     tau1_l: list[float] = []
     tau2_l: list[float] = []
     dist_l: list[float] = []
-    prev1, prev2 = x[S.TAU1], x[S.TAU2]
-    rest = n_sub - delay_steps
+    stepper = PeriodStepper(x, params, period, scenario.loop.command_delay_s)
+    step_period = stepper.period
     tick = max(1, n // 100)
     step = ctrl.step
     start = time.perf_counter()
     for k in range(n):
         th = x[0]
         cmd1, cmd2 = step(k * period, quantize(th + noise[k], cpr))
-        lk = load[k]
-        if delay_steps:
-            advance(x, params, prev1, prev2, lk, delay_steps)
-        if rest:
-            advance(x, params, cmd1, cmd2, lk, rest)
-        prev1, prev2 = cmd1, cmd2
+        step_period(cmd1, cmd2, load[k])
         theta_l.append(th)
         u_l.append(ctrl.u)
         tau1_l.append(cmd1)
