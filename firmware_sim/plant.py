@@ -15,6 +15,10 @@ load angle/velocity, motor angles/velocities, drive output torques (after the
 current-loop lag), drive set-points (after clamp and slew), gap-crossing counts,
 in-gap flags, time, and the drive's limit flags for the last call.
 
+The rig has a holding brake (``p[P.HOLD] = 1``): while it is applied the load
+stands still (set its velocity to zero when applying it) and the rotors still
+move and load the meshes, so the drives can preload the gear before release.
+
 One step function serves every caller: :func:`advance` integrates ``n`` fixed
 RK4 steps in place. It is compiled with numba (a measured choice, see README):
 the pure-Python version of the same function runs when numba is disabled
@@ -79,9 +83,10 @@ class P:
     LAG = 11  # drive current-loop time constant, s
     LIMIT = 12  # drive torque clamp, N m (motor side)
     SLEW = 13  # drive slew limit, N m/s
+    HOLD = 14  # 1.0 while the rig's holding brake clamps the load (it does not move)
 
 
-PARAM_SIZE = 14
+PARAM_SIZE = 15
 
 
 def plant_params(plant: PlantConfig, drive: DriveConfig) -> FloatArray:
@@ -169,7 +174,11 @@ def _deriv(
     g2 = t2 if t2 > 0.0 else 0.0
     grasp = n * (g1 if g1 < g2 else g2)
     friction = (p[1] + p[9] * grasp) * om
-    dom = (m1 + m2 - friction + p[2] * math.sin(th) + load) / p[0]
+    if p[14] > 0.0:  # holding brake: the load stands still, the rotors still move
+        dom = 0.0
+        om = 0.0
+    else:
+        dom = (m1 + m2 - friction + p[2] * math.sin(th) + load) / p[0]
     dom1 = (n * t1 - p[8] * om1 - m1) / p[7]
     dom2 = (-n * t2 - p[8] * om2 - m2) / p[7]  # mirrored mount
     lag = p[11]

@@ -189,3 +189,21 @@ def test_preloaded_initial_state_is_static_equilibrium():
     advance(x, p, 0.05, 0.05, 0.0, 1000)
     assert abs(x[S.THETA] - x0[S.THETA]) < 1e-9
     assert abs((x[S.THETA_M1] - x[S.THETA]) - (x0[S.THETA_M1] - x0[S.THETA])) < 1e-9
+
+
+def test_holding_brake_lets_drives_preload_the_gear():
+    from firmware_sim.plant import P
+
+    pc = PlantConfig(initial_angle_rad=0.1)  # inverted: would fall without the brake
+    dc = DriveConfig()
+    p = plant_params(pc, dc)
+    p[P.HOLD] = 1.0
+    x = initial_state(pc, dc, 0.0)
+    advance(x, p, 0.05, 0.05, 0.0, 5000)  # 0.5 s of preload against the held load
+    assert x[S.THETA] == 0.1 and x[S.OMEGA] == 0.0
+    ref = initial_state(pc, dc, 0.05)  # the static preloaded state the simulation starts in
+    assert x[S.THETA_M1] == pytest.approx(ref[S.THETA_M1], abs=1e-6)
+    assert x[S.THETA_M2] == pytest.approx(ref[S.THETA_M2], abs=1e-6)
+    p[P.HOLD] = 0.0
+    advance(x, p, 0.05, 0.05, 0.0, 1000)
+    assert x[S.THETA] > 0.1  # released: gravity takes over
