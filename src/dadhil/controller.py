@@ -82,6 +82,8 @@ class Controller(Protocol):
 
     def step(self, t: float, counts: int | None) -> tuple[float, float]: ...
 
+    def coast(self, t: float) -> None: ...
+
 
 def _floats(m: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(m, dtype=float).ravel()]
@@ -187,6 +189,21 @@ class RegulatorController:
         self.error = z[0] - r
         return self.allocation.split(u)
 
+    def coast(self, t: float) -> None:
+        """A cycle that passed without us: no reading, and the drives held the last command.
+
+        The real-time loop calls it for encoder frames it learns were lost (from
+        the alive counter), so the observer's clock stays in step with the plant.
+        """
+        if not self._started:
+            return
+        z = self.z if self._kf is None else self._kalman_correct(None)
+        u = self._u_prev
+        if self._fast:
+            self._predict(z, u, u)
+        else:
+            self._kalman_predict(t, u, False)
+
     def _correct(self, y: float | None) -> list[float]:
         """Fast path: z = z_pred + L (y - theta_pred), unrolled for 2 or 4 states."""
         z = self.z
@@ -279,6 +296,9 @@ class PidController:
         self.u = 0.0
         self.disturbance = 0.0
         self.error = 0.0
+
+    def coast(self, t: float) -> None:
+        """A lost cycle: the PID has no model to predict with, so it keeps its state."""
 
     def step(self, t: float, counts: int | None) -> tuple[float, float]:
         g = self.gains

@@ -94,3 +94,16 @@ def test_counts_round_trip_to_cell_middle():
     for theta in (-1.0, -1e-5, 0.0, 0.3, 3.0):
         c = quantize(theta, 16384)
         assert abs(counts_to_rad(c, 16384) - theta) <= math.pi / 16384 + 1e-15
+
+
+def test_coast_predicts_with_the_held_command(paper):
+    ctrl = build_controller(paper)
+    assert isinstance(ctrl, RegulatorController)
+    for k in range(30):
+        ctrl.step(k * 1e-3, quantize(0.1, 16384))
+    z, u = np.array(ctrl.z), ctrl.u
+    ctrl.coast(0.030)
+    obs = ctrl.design.observer
+    expected = obs.Az @ z + (obs.B0[:, 0] + obs.B1[:, 0]) * u
+    np.testing.assert_allclose(ctrl.z, expected, rtol=1e-12, atol=1e-15)
+    assert ctrl.u == u
