@@ -1,14 +1,20 @@
 """The ``dadhil`` command line.
 
-Sub-commands: ``sim`` (one offline closed-loop run) and ``compare`` (the
-ablation study). Every error a user can cause ends as one line on stderr,
-``dadhil: error: ...``, and exit status 2; nothing already written is removed.
+Sub-commands: ``sim`` (one offline closed-loop run), ``compare`` (the
+ablation study), ``run`` (the real-time controller on a CAN bus), ``hil`` (the
+emulator and the controller together: the main job) and ``emulate`` (the
+firmware emulator alone, as ``python -m firmware_sim``).
+
+Every error a user can cause ends as one line on stderr, ``dadhil: error: ...``,
+and exit status 2; a run that ends in SAFE prints ``dadhil: fault: <cause>`` and
+exits 1. Nothing already written is removed.
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -23,6 +29,7 @@ from dadhil.config import builtin_scenarios, load_scenario
 from dadhil.errors import DadhilError
 
 EXIT_USAGE = 2
+EXIT_FAULT = 1
 
 
 class DelayedProgress:
@@ -139,6 +146,117 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _timing_table(summary: dict[str, Any]) -> Table:
+    table = Table(title="timing")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    rows = [
+        ("cycles", "cycles", "{:d}"),
+        ("latency p50 [us]", "latency_p50_us", "{:.0f}"),
+        ("latency p99 [us]", "latency_p99_us", "{:.0f}"),
+        ("latency max [us]", "latency_max_us", "{:.0f}"),
+        ("missed cycles", "missed_cycles", "{:d}"),
+        ("encoder interval p50 [us]", "enc_interval_p50_us", "{:.0f}"),
+        ("encoder jitter p99 [us]", "enc_jitter_p99_us", "{:.0f}"),
+        ("command jitter p99 [us]", "cmd_jitter_p99_us", "{:.0f}"),
+        ("lost encoder frames", "lost_encoder_frames", "{:d}"),
+    ]
+    for label, key, pattern in rows:
+        if key in summary and summary[key] is not None:
+            table.add_row(label, pattern.format(summary[key]))
+    rejected = summary.get("rejected") or {}
+    table.add_row("rejected frames", ", ".join(f"{k} {v}" for k, v in rejected.items() if v) or "0")
+    return table
+
+
+def _print_loop_summary(title: str, summary: dict[str, Any]) -> None:
+    console = _stdout_console()
+    if "rmse_rad" in summary:
+        console.print(_metrics_table(title, [(summary.get("drive", ""), summary)]))
+    console.print(_timing_table(summary))
+
+
+def _add_bus_args(p: argparse.ArgumentParser, required: bool) -> None:
+    p.add_argument("-i", "--interface", required=required, help="python-can interface")
+    p.add_argument("-c", "--channel", required=required, help="python-can channel")
+    p.add_argument("-b", "--bitrate", type=int, help="bitrate, bit/s")
+
+
+def _scenario_with_rate(name: str, rate: float | None) -> str:
+    if rate is None:
+        return name
+    from dadhil.hil import scenario_override
+
+    path = Path(tempfile.mkdtemp(prefix="dadhil-run-")) / "scenario.toml"
+    path.write_text(scenario_override(name, rate, "realtime"))
+    return str(path)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from dadhil.report import save_json
+    from dadhil.rtloop import LoopFault, LoopOptions, open_bus, run_controller
+
+    scenario = load_scenario(_scenario_with_rate(args.scenario, args.rate))
+    duration = args.duration if args.duration is not None else scenario.duration_s
+    options = LoopOptions(
+        duration_s=duration,
+        realtime=args.rt,
+        cpu=args.cpu,
+        encoder_timeout_periods=3.0 if args.timing == "realtime" else 1000.0,
+    )
+    bus = open_bus(args.interface, args.channel, args.bitrate)
+    try:
+        summary = run_controller(bus, scenario, options, dashboard=not args.quiet)
+    except LoopFault as exc:
+        print(f"dadhil: fault: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    finally:
+        bus.shutdown()
+    if args.json:
+        save_json(Path(args.json), summary)
+    if not args.quiet:
+        _print_loop_summary(f"dadhil run: {scenario.name}", summary)
+    return 0
+
+
+def cmd_hil(args: argparse.Namespace) -> int:
+    from dadhil.hil import HilOptions, run_hil
+    from dadhil.report import save_json
+    from dadhil.rtloop import LoopFault
+
+    if (args.interface is None) != (args.channel is None):
+        raise DadhilError("give both -i and -c, or neither (a private unixcan bus)")
+    opts = HilOptions(
+        scenario=args.scenario,
+        duration_s=args.duration,
+        rate_hz=args.rate,
+        timing=args.timing,
+        interface=args.interface,
+        channel=args.channel,
+        bitrate=args.bitrate,
+        dashboard=not args.quiet,
+        realtime=args.rt,
+        cpu=args.cpu,
+        emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
+    )
+    try:
+        summary = run_hil(opts)
+    except LoopFault as exc:
+        print(f"dadhil: fault: {exc}", file=sys.stderr)
+        return EXIT_FAULT
+    if args.json:
+        save_json(Path(args.json), summary)
+    if not args.quiet:
+        _print_loop_summary(f"dadhil hil: {summary['scenario']} ({args.timing})", summary)
+    return 0
+
+
+def cmd_emulate(args: argparse.Namespace) -> int:
+    from firmware_sim.__main__ import main as emulator_main
+
+    return int(emulator_main(args.emulator_args))
+
+
 class _Parser(argparse.ArgumentParser):
     """argparse that reports usage errors as one line, like every other error."""
 
@@ -175,6 +293,39 @@ def build_parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--out", required=True, metavar="DIR", help="output directory")
     cmp_.add_argument("--quiet", action="store_true", help="print nothing on success")
     cmp_.set_defaults(func=cmd_compare)
+
+    for name, helptext in (
+        ("run", "real-time controller loop on a CAN bus"),
+        ("hil", "emulator process + controller on a private bus: the HIL demo"),
+    ):
+        p = sub.add_parser(name, help=helptext)
+        _add_bus_args(p, required=name == "run")
+        p.add_argument("--scenario", default="paper", help=scen_help)
+        p.add_argument("--duration", type=float, help="run time, s (default: the scenario's)")
+        p.add_argument("--rate", type=float, help="loop rate, Hz (default: the scenario's)")
+        p.add_argument(
+            "--timing",
+            choices=("realtime", "lockstep"),
+            default="realtime",
+            help="lockstep: the emulator advances one period per command pair",
+        )
+        p.add_argument("--rt", action="store_true", help="SCHED_FIFO and CPU affinity")
+        p.add_argument("--cpu", type=int, help="with --rt: the CPU to pin to")
+        p.add_argument("--json", metavar="OUT.json", help="write the summary")
+        p.add_argument("--quiet", action="store_true", help="no dashboard, no table")
+        if name == "hil":
+            p.add_argument(
+                "--fault", action="append", metavar="KIND:key=value,...",
+                help="inject a fault in the emulator (repeatable)",
+            )  # fmt: skip
+        p.set_defaults(func=cmd_run if name == "run" else cmd_hil)
+
+    emu = sub.add_parser(
+        "emulate", help="the firmware emulator (python -m firmware_sim); args pass through",
+        add_help=False,
+    )  # fmt: skip
+    emu.add_argument("emulator_args", nargs=argparse.REMAINDER)
+    emu.set_defaults(func=cmd_emulate)
     return parser
 
 

@@ -1228,6 +1228,20 @@ class Codec:
         """GenMsgCycleTime of a message in seconds; None for event messages."""
         return self.message(name).cycle_time_s
 
+    def counter_reader(self, message_name: str) -> Callable[[bytes | bytearray], int]:
+        """The alive counter of a frame of ``message_name``, read without any check.
+
+        For gap accounting after the E2E check has passed (how many frames were
+        lost in between); the bit position comes from the DBC.
+        """
+        sig = self.message(message_name).counter
+        shift, mask = sig.start, (1 << sig.length) - 1
+
+        def read(data: bytes | bytearray) -> int:
+            return (int.from_bytes(data, "little") >> shift) & mask
+
+        return read
+
     def limits(self, message_name: str, signal_name: str) -> tuple[float, float]:
         """Physical encode range ``(min, max)`` of a signal, from the DBC."""
         sig = self._signal(message_name, signal_name)

@@ -1,0 +1,169 @@
+"""``dadhil hil``: the whole stack in one command, emulator and controller on a real bus.
+
+It makes a private ``unixcan`` bus (a fresh 0700 directory, removed at the end)
+unless ``-i/-c`` name one (e.g. ``-i socketcan -c vcan0``), starts
+``firmware_sim`` as a **separate process** on it, runs the controller loop of
+:mod:`dadhil.rtloop` in this process, then stops both and reports tracking and
+timing metrics. The emulator gets the same scenario, with the command-line
+overrides (rate, timing) written into a small scenario file that inherits it.
+
+Clean-up is unconditional: the emulator is asked to stop (SIGTERM), killed if it
+does not within a few seconds, and dies with this process if this process is
+killed (``PR_SET_PDEATHSIG``); the bus directory and its socket files are removed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dadhil.config import Scenario, load_scenario
+from dadhil.errors import BusError, DadhilError
+from dadhil.rtloop import LoopFault, LoopOptions, open_bus, run_controller
+
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
+
+
+@dataclass(frozen=True)
+class HilOptions:
+    scenario: str
+    duration_s: float | None = None
+    rate_hz: float | None = None
+    timing: str = "realtime"
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    dashboard: bool = False
+    realtime: bool = False
+    cpu: int | None = None
+    emulator_args: tuple[str, ...] = ()
+
+
+def scenario_override(base: str, rate_hz: float | None, timing: str) -> str:
+    """TOML of a scenario that inherits ``base`` and sets the run's overrides."""
+    ref = base if not (base.endswith(".toml") or Path(base).exists()) else str(Path(base).resolve())
+    lines = [f"base = {json.dumps(ref)}", "[emulator]", f"timing = {json.dumps(timing)}"]
+    if rate_hz is not None:
+        lines += ["[loop]", f"rate_hz = {rate_hz!r}"]
+    return "\n".join(lines) + "\n"
+
+
+@contextlib.contextmanager
+def emulator_process(
+    scenario_file: Path,
+    interface: str,
+    channel: str,
+    bitrate: int | None,
+    env: dict[str, str],
+    workdir: Path,
+    extra: tuple[str, ...] = (),
+) -> Iterator[subprocess.Popen[bytes]]:
+    """``python -m firmware_sim`` on the bus; always stopped on exit."""
+    cmd = [
+        sys.executable, "-m", "firmware_sim", "-i", interface, "-c", channel,
+        "--scenario", str(scenario_file), "--summary-json", str(workdir / "emulator.json"),
+    ]  # fmt: skip
+    if bitrate:
+        cmd += ["-b", str(bitrate)]
+    cmd += list(extra)
+    log_file = (workdir / "emulator.log").open("wb")
+    child = subprocess.Popen(
+        cmd,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=log_file,
+        stderr=subprocess.STDOUT,
+        preexec_fn=_die_with_parent,
+    )
+    try:
+        yield child
+    finally:
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+            try:
+                child.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
+        log_file.close()
+
+
+def _tail(path: Path, lines: int = 3) -> str:
+    try:
+        text = path.read_text(errors="replace").strip().splitlines()
+    except OSError:
+        return ""
+    return " | ".join(text[-lines:])
+
+
+def run_hil(opts: HilOptions) -> dict[str, Any]:
+    """Run the HIL demo; returns the controller summary (with the emulator's) or raises."""
+    scenario: Scenario = load_scenario(opts.scenario)  # validate before starting anything
+    work = Path(tempfile.mkdtemp(prefix="dadhil-hil-"))  # 0700
+    try:
+        scenario_file = work / "scenario.toml"
+        scenario_file.write_text(scenario_override(opts.scenario, opts.rate_hz, opts.timing))
+        scenario = load_scenario(str(scenario_file))
+        env = dict(os.environ)
+        bus_kwargs: dict[str, Any] = {}
+        if opts.interface is None:
+            interface, channel = "unixcan", "hil"
+            base = work / "bus"
+            base.mkdir(mode=0o700)
+            env["DADHIL_UNIXCAN_DIR"] = str(base)
+            bus_kwargs["base_dir"] = str(base)
+        else:
+            interface = opts.interface
+            channel = opts.channel or ""
+            if not channel:
+                raise DadhilError("-i given without -c: name the channel too")
+        duration = opts.duration_s if opts.duration_s is not None else scenario.duration_s
+        options = LoopOptions(
+            duration_s=duration,
+            realtime=opts.realtime,
+            cpu=opts.cpu,
+            encoder_timeout_periods=3.0 if opts.timing == "realtime" else 1000.0,
+        )
+        with emulator_process(
+            scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args
+        ) as child:
+            bus = open_bus(interface, channel, opts.bitrate, **bus_kwargs)
+            try:
+                summary = run_controller(bus, scenario, options, dashboard=opts.dashboard)
+            except LoopFault as exc:
+                code = child.poll()
+                if code is not None and code != 0:
+                    detail = _tail(work / "emulator.log")
+                    raise LoopFault(f"{exc} (emulator exited {code}: {detail})") from None
+                raise
+            except BusError:
+                raise
+            finally:
+                bus.shutdown()
+        emu = work / "emulator.json"
+        if emu.exists():
+            with contextlib.suppress(ValueError, OSError):
+                summary["emulator"] = json.loads(emu.read_text())
+        summary["timing"] = opts.timing
+        return summary
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
