@@ -1,0 +1,744 @@
+"""python-can interface ``unixcan``: a CAN bus between processes of one host, no broker.
+
+For hosts whose kernel has no CAN (no SocketCAN, no vcan: many containers and CI
+VMs), this module lets processes of one user share a virtual CAN bus::
+
+    bus = can.Bus(interface="unixcan", channel="bench0")
+    python -m can.logger -i unixcan -c bench0
+
+How it works. Every bus instance binds one Unix datagram socket (AF_UNIX,
+SOCK_DGRAM) in the channel directory ``<base>/<channel>/`` and sends each frame
+with one ``sendto`` to every other socket found there (the list is cached and
+rescanned when the directory changes), so a frame reaches every instance on the
+channel, and itself only with ``receive_own_messages=True``. A datagram is a
+24-byte header (magic ``b"uC"``, version, sender id, sequence number, float64
+timestamp) followed by a SocketCAN ``struct can_frame`` (16 bytes) or
+``struct canfd_frame`` (72 bytes) in host byte order, the kind told by the
+length as in SocketCAN. The timestamp of a received message is the sender's
+``time.time()`` at send (the instant the frame was "on the wire"), or the
+message's own timestamp with ``preserve_timestamps=True``.
+
+Delivery. Datagrams are not lost by the kernel: when a receiver's queue is full
+(it holds ``net.unix.max_dgram_qlen`` datagrams, 10 by default), ``send`` blocks
+until the receiver reads, up to its ``timeout`` (``None``: forever, ``0``: not
+at all), then raises :class:`UnixCanOperationError` naming the peers that did
+not get the frame (the others did). Frames from one sender arrive in order;
+receivers count sequence gaps (``stats.seq_gaps``) so a loss can never go
+unnoticed. A receiver that stops reading therefore slows every sender, as a
+receiver that never acknowledges would on a real bus: read from a thread (e.g.
+:class:`can.Notifier`) if the same process also sends a lot, and pass a send
+timeout where blocking is not acceptable. A peer that leaves removes its socket
+file (also at interpreter exit without ``shutdown()``); the socket of a process
+that died is removed by the next sender.
+
+Latency. ``recv`` polls the socket for ``busy_poll_us`` (default 100 us) before
+it sleeps, because waking a sleeping process costs tens of microseconds on a
+virtual machine: a frame that arrives within that window is seen at once. On a
+2-core VM a python-can round trip between two processes takes ~20-35 us at the
+median this way and ~80-130 us without polling (``tools/bench_transport.py``).
+The price is up to ``busy_poll_us`` of CPU time per wait that finds no frame;
+pass ``busy_poll_us=0`` where CPU matters more than latency.
+
+Security. The base directory (``base_dir`` argument, else ``$DADHIL_UNIXCAN_DIR``,
+else ``$XDG_RUNTIME_DIR/dadhil-unixcan``, else ``/tmp/dadhil-unixcan-<uid>``)
+must be owned by the user and not writable by group or others; channel
+directories are created mode 0700 and refused if group or others have any
+access; sockets are mode 0600. There is no network listener. Channel names are
+1 to 64 characters of ``[A-Za-z0-9_.-]`` starting with a letter, digit or ``_``.
+
+Bus load. Each frame is costed with :mod:`dadhil.busload` (worst-case bit
+stuffing, IFS included) at ``bitrate`` (default 1 Mbit/s) and, for CAN FD with
+bit-rate switch, ``data_bitrate``; :attr:`UnixCanBus.stats` and
+:meth:`UnixCanBus.bus_load` report the traffic this instance saw (counters are
+not locked against concurrent receivers: read from one thread for exact counts).
+
+Limits: one host, one user; no arbitration (frames are not reordered by ID and
+there is no bus-off or error-passive state), no ACK or retransmission, and the
+bit rate is used for accounting only: frames travel as fast as the host allows.
+Linux only (AF_UNIX datagram semantics and the socket-path limit of 107 bytes).
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import errno
+import functools
+import logging
+import os
+import re
+import secrets
+import select
+import socket
+import stat
+import struct
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, NoReturn
+
+import can
+from can.bus import BusState, CanProtocol
+from can.typechecking import AutoDetectedConfig
+
+from dadhil.busload import frame_bits
+from dadhil.errors import BusError
+
+__all__ = [
+    "DEFAULT_BUSY_POLL_US",
+    "ENV_BASE_DIR",
+    "UnixCanBus",
+    "UnixCanInitializationError",
+    "UnixCanOperationError",
+    "UnixCanStats",
+    "default_base_dir",
+    "validate_channel",
+]
+
+log = logging.getLogger(__name__)
+
+#: Environment variable that overrides the base directory of all channels.
+ENV_BASE_DIR = "DADHIL_UNIXCAN_DIR"
+#: Default time ``recv`` polls before it sleeps (see ``busy_poll_us``).
+DEFAULT_BUSY_POLL_US = 100.0
+
+_CHANNEL_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
+_SOCK_SUFFIX = ".sock"
+_MAX_SUN_PATH = 107  # sizeof(sun_path) minus the terminating NUL
+_BUF_BYTES = 4 * 1024 * 1024  # capped by net.core.{w,r}mem_max
+# A directory mtime younger than this is not trusted to reveal later changes:
+# the kernel stamps files with a coarse clock (one scheduler tick).
+_SETTLE_NS = 50_000_000
+
+# SocketCAN constants (linux/can.h)
+_CAN_EFF_FLAG = 0x80000000
+_CAN_RTR_FLAG = 0x40000000
+_CAN_ERR_FLAG = 0x20000000
+_CAN_SFF_MASK = 0x000007FF
+_CAN_EFF_MASK = 0x1FFFFFFF
+_CANFD_BRS = 0x01
+_CANFD_ESI = 0x02
+_CANFD_FDF = 0x04
+
+_MAGIC = b"uC"
+_VERSION = 1
+# header: magic, version, reserved, sender id, sequence, timestamp;
+# then can_frame / canfd_frame head: can_id, len, flags (__pad), __res0, len8_dlc/__res1
+_WIRE = struct.Struct("=2sBBIQdIBBBB")
+_HEADER_SIZE = 24
+_CLASSIC_SIZE = _HEADER_SIZE + 16
+_FD_SIZE = _HEADER_SIZE + 72
+_ZEROS = bytes(64)
+_FD_PADDED = [can.util.dlc2len(can.util.len2dlc(length)) for length in range(65)]
+
+
+class UnixCanInitializationError(can.CanInitializationError, BusError):
+    """The bus cannot be opened (bad channel name, unsafe directory, ...)."""
+
+
+class UnixCanOperationError(can.CanOperationError, BusError):
+    """A frame could not be sent or received (timeout, closed bus, invalid frame)."""
+
+
+@dataclass(frozen=True)
+class UnixCanStats:
+    """Traffic seen by one bus instance since it opened or since ``reset_stats()``.
+
+    ``bits_*`` are worst-case stuffed bits with the IFS (see :mod:`dadhil.busload`);
+    ``busy_s`` is the bus time of every frame this instance sent or received from
+    another instance, at the configured bit rates, so ``bus_load`` is the share of
+    a real bus these frames would occupy.
+    """
+
+    frames_sent: int
+    frames_received: int
+    bits_sent: int
+    bits_received: int
+    busy_s: float
+    elapsed_s: float
+    seq_gaps: int
+    malformed: int
+    peers: int
+
+    @property
+    def bus_load(self) -> float:
+        """``busy_s / elapsed_s`` (0.0 before any time has passed)."""
+        return self.busy_s / self.elapsed_s if self.elapsed_s > 0 else 0.0
+
+
+def validate_channel(channel: object) -> str:
+    """Return ``channel`` as a channel name, or raise :class:`UnixCanInitializationError`.
+
+    A name is 1 to 64 characters of ``[A-Za-z0-9_.-]`` that does not start with
+    ``.`` or ``-``, so it can never leave the base directory.
+    """
+    if channel is None:
+        raise UnixCanInitializationError(
+            "unixcan needs a channel name, e.g. can.Bus(interface='unixcan', channel='bench0')"
+        )
+    name = str(channel)
+    if not _CHANNEL_RE.fullmatch(name):
+        raise UnixCanInitializationError(
+            f"invalid unixcan channel name {name!r}: use 1 to 64 characters of "
+            "[A-Za-z0-9_.-], not starting with '.' or '-'"
+        )
+    return name
+
+
+def default_base_dir() -> str:
+    """The base directory used when none is given: ``$DADHIL_UNIXCAN_DIR``, else
+    ``$XDG_RUNTIME_DIR/dadhil-unixcan``, else ``/tmp/dadhil-unixcan-<uid>``."""
+    env = os.environ.get(ENV_BASE_DIR)
+    if env:
+        return os.path.abspath(env)
+    runtime = os.environ.get("XDG_RUNTIME_DIR")
+    if runtime:
+        return os.path.join(runtime, "dadhil-unixcan")
+    return f"/tmp/dadhil-unixcan-{os.getuid()}"
+
+
+def _refuse(path: str, problem: str) -> UnixCanInitializationError:
+    return UnixCanInitializationError(f"unixcan: refusing directory {path}: {problem}")
+
+
+def _check_dir(path: str, *, private: bool) -> None:
+    """Raise unless ``path`` is a directory of ours that others cannot write
+    (``private``: cannot access at all)."""
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        raise _refuse(path, exc.strerror or str(exc)) from exc
+    if not stat.S_ISDIR(st.st_mode):
+        raise _refuse(path, "not a directory")
+    uid = os.getuid()
+    if st.st_uid != uid:
+        raise _refuse(path, f"owned by uid {st.st_uid}, not by the current user (uid {uid})")
+    mode = stat.S_IMODE(st.st_mode)
+    if private and mode & 0o077:
+        raise _refuse(
+            path, f"mode {mode:04o} gives group/others access; it must be 0700 (chmod 700 {path})"
+        )
+    if mode & 0o022:
+        raise _refuse(
+            path, f"mode {mode:04o} is writable by group/others; use a directory only you can write"
+        )
+
+
+def _make_dir(path: str, *, private: bool) -> None:
+    try:
+        os.makedirs(path, mode=0o700, exist_ok=True)
+    except FileExistsError:
+        pass  # not a directory: _check_dir says so
+    except OSError as exc:
+        raise _refuse(path, f"cannot create it: {exc.strerror or exc}") from exc
+    _check_dir(path, private=private)
+
+
+def _unlink_if_owner(path: str, pid: int) -> None:
+    if os.getpid() == pid:  # not in a forked child that inherited the bus
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+
+
+class UnixCanBus(can.BusABC):
+    """A python-can bus over Unix datagram sockets; see the module docstring.
+
+    :param channel: channel name (``[A-Za-z0-9_.-]``, at most 64 characters).
+    :param receive_own_messages: also receive the frames this instance sends.
+    :param fd: allow CAN FD frames (``protocol`` is then ``CanProtocol.CAN_FD``).
+    :param bitrate: nominal bit rate for bus-load accounting, bit/s.
+    :param data_bitrate: FD data-phase bit rate for accounting (default ``bitrate``).
+    :param base_dir: directory holding the channel directories (see module docstring).
+    :param preserve_timestamps: send the message's own timestamp instead of the time of send.
+    :param busy_poll_us: how long ``recv`` polls the socket before it sleeps, in
+        microseconds (``0``: sleep at once). Polling trades CPU time for latency.
+    :param can_filters: software filters, see :meth:`can.BusABC.set_filters`.
+    :param kwargs: other python-can options (``timing`` is used for the bit rates;
+        the rest are accepted and ignored).
+    """
+
+    def __init__(
+        self,
+        channel: Any = None,
+        receive_own_messages: bool = False,
+        fd: bool = False,
+        bitrate: int | str | None = None,
+        data_bitrate: int | str | None = None,
+        base_dir: str | os.PathLike[str] | None = None,
+        preserve_timestamps: bool = False,
+        busy_poll_us: float | str = DEFAULT_BUSY_POLL_US,
+        can_filters: can.typechecking.CanFilters | None = None,
+        **kwargs: Any,
+    ) -> None:
+        name = validate_channel(channel)
+        timing = kwargs.get("timing")
+        if bitrate is None and timing is not None:
+            bitrate = getattr(timing, "nom_bitrate", None) or getattr(timing, "bitrate", None)
+        if data_bitrate is None and timing is not None:
+            data_bitrate = getattr(timing, "data_bitrate", None)
+        self.bitrate = int(bitrate) if bitrate is not None else 1_000_000
+        self.data_bitrate = int(data_bitrate) if data_bitrate is not None else self.bitrate
+        if self.bitrate <= 0 or self.data_bitrate <= 0:
+            raise UnixCanInitializationError(
+                f"unixcan: bit rates must be positive (bitrate={self.bitrate}, "
+                f"data_bitrate={self.data_bitrate})"
+            )
+        self.fd = bool(fd)
+        self._can_protocol = CanProtocol.CAN_FD if self.fd else CanProtocol.CAN_20
+        self.receive_own_messages = bool(receive_own_messages)
+        self.preserve_timestamps = bool(preserve_timestamps)
+        self.busy_poll_us = float(busy_poll_us)
+        if self.busy_poll_us < 0:
+            raise UnixCanInitializationError(
+                f"unixcan: busy_poll_us must be >= 0, got {self.busy_poll_us}"
+            )
+        self._busy_poll_s = self.busy_poll_us * 1e-6
+        self.channel_name = name
+
+        base = os.path.abspath(os.fspath(base_dir)) if base_dir is not None else default_base_dir()
+        self.base_dir = base
+        self.directory = os.path.join(base, name)
+        _make_dir(base, private=False)
+        _make_dir(self.directory, private=True)
+
+        self._id = secrets.randbits(32)
+        self._name = f"{os.getpid()}-{self._id:08x}{_SOCK_SUFFIX}"
+        self.path = os.path.join(self.directory, self._name)
+        if len(os.fsencode(self.path)) + 5 > _MAX_SUN_PATH:  # + 5: the ".tmp" name bound first
+            raise UnixCanInitializationError(
+                f"unixcan: socket path {self.path} is longer than {_MAX_SUN_PATH} bytes; "
+                f"use a shorter base directory (base_dir or ${ENV_BASE_DIR})"
+            )
+        self._sock = self._open_socket()
+        self._closed = False
+        # A program that exits without shutdown() still removes its socket file.
+        self._at_exit = functools.partial(_unlink_if_owner, self.path, os.getpid())
+        atexit.register(self._at_exit)
+        self.channel_info = f"unixcan channel {name} ({self.directory})"
+
+        self._send_lock = threading.Lock()
+        self._seq = 0
+        self._peers: list[str] = []
+        self._dir_mtime_ns = -1
+        self._unsettled = True
+        self._snd_timeout = -1.0  # SO_SNDTIMEO value last set
+        self._last_seq: dict[int, int] = {}
+        self._costs: dict[int, tuple[int, float]] = {}
+        self._last_warning = -1e9
+        self.reset_stats()
+        super().__init__(channel=name, can_filters=can_filters, **kwargs)
+
+    def _open_socket(self) -> socket.socket:
+        sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        # Bind under a name peers ignore, then rename: a socket file that
+        # appears under *.sock is always already bound, so ECONNREFUSED on it
+        # can only mean its owner is gone.
+        tmp = os.path.join(self.directory, f".{self._name}.tmp")
+        try:
+            for option in (socket.SO_SNDBUF, socket.SO_RCVBUF):
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, option, _BUF_BYTES)
+            sock.bind(tmp)
+            os.chmod(tmp, 0o600)
+            os.rename(tmp, self.path)
+        except OSError as exc:
+            sock.close()
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise UnixCanInitializationError(
+                f"unixcan: cannot bind a socket in {self.directory}: {exc.strerror or exc}"
+            ) from exc
+        return sock
+
+    # --- statistics -------------------------------------------------------
+
+    def reset_stats(self) -> None:
+        """Zero the counters of :attr:`stats` and restart its clock."""
+        self._t0 = time.monotonic()
+        self._frames_sent = 0
+        self._bits_sent = 0
+        self._busy_sent = 0.0
+        self._frames_received = 0
+        self._bits_received = 0
+        self._busy_received = 0.0
+        self._seq_gaps = 0
+        self._malformed = 0
+
+    @property
+    def stats(self) -> UnixCanStats:
+        """A snapshot of the traffic counters (see :class:`UnixCanStats`)."""
+        return UnixCanStats(
+            frames_sent=self._frames_sent,
+            frames_received=self._frames_received,
+            bits_sent=self._bits_sent,
+            bits_received=self._bits_received,
+            busy_s=self._busy_sent + self._busy_received,
+            elapsed_s=time.monotonic() - self._t0,
+            seq_gaps=self._seq_gaps,
+            malformed=self._malformed,
+            peers=len(self._peers),
+        )
+
+    def bus_load(self, elapsed_s: float | None = None) -> float:
+        """Share of the bus used by the frames seen, over ``elapsed_s`` seconds
+        (default: since the bus opened or since :meth:`reset_stats`)."""
+        busy = self._busy_sent + self._busy_received
+        if elapsed_s is None:
+            elapsed_s = time.monotonic() - self._t0
+        return busy / elapsed_s if elapsed_s > 0 else 0.0
+
+    def _cost(self, can_id: int, length: int, flags: int, is_fd: bool) -> tuple[int, float]:
+        key = (can_id & 0xE0000000) | (flags << 8) | length | (0x10000 if is_fd else 0)
+        cost = self._costs.get(key)
+        if cost is None:
+            bits = frame_bits(
+                length,
+                extended=bool(can_id & _CAN_EFF_FLAG),
+                fd=is_fd,
+                bitrate_switch=bool(flags & _CANFD_BRS),
+                remote=bool(can_id & _CAN_RTR_FLAG),
+                error=bool(can_id & _CAN_ERR_FLAG),
+            )
+            cost = (bits.total, bits.duration(self.bitrate, self.data_bitrate))
+            self._costs[key] = cost
+        return cost
+
+    # --- peers ------------------------------------------------------------
+
+    def _refresh_peers(self) -> None:
+        try:
+            mtime = os.stat(self.directory).st_mtime_ns
+        except OSError as exc:
+            raise UnixCanOperationError(
+                f"unixcan: channel directory {self.directory} is gone: {exc.strerror}"
+            ) from exc
+        if mtime == self._dir_mtime_ns and not self._unsettled:
+            return
+        with os.scandir(self.directory) as entries:
+            names = sorted(
+                e.name for e in entries if e.name.endswith(_SOCK_SUFFIX) and e.name != self._name
+            )
+        self._peers = [os.path.join(self.directory, n) for n in names]
+        self._dir_mtime_ns = mtime
+        self._unsettled = time.time_ns() - mtime < _SETTLE_NS
+
+    def _drop_peer(self, path: str, *, stale: bool) -> None:
+        with contextlib.suppress(ValueError):
+            self._peers.remove(path)
+        if stale:
+            # The process that bound it is gone (the file appears bound, see _open_socket).
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+            log.info("unixcan %s: removed stale socket %s", self.channel_name, path)
+
+    @property
+    def peers(self) -> list[str]:
+        """Socket paths of the other instances on the channel (rescanned now)."""
+        with self._send_lock:
+            self._refresh_peers()
+            return list(self._peers)
+
+    # --- send -------------------------------------------------------------
+
+    def _encode(
+        self, msg: can.Message, seq: int, timestamp: float
+    ) -> tuple[bytes, tuple[int, float]]:
+        """The datagram for ``msg`` and its cost (bits, bus seconds)."""
+        can_id = msg.arbitration_id
+        if msg.is_extended_id or msg.is_error_frame:
+            if not 0 <= can_id <= _CAN_EFF_MASK:
+                raise UnixCanOperationError(f"unixcan: 29-bit ID out of range: {can_id:#x}")
+            if msg.is_extended_id:
+                can_id |= _CAN_EFF_FLAG
+        elif not 0 <= can_id <= _CAN_SFF_MASK:
+            raise UnixCanOperationError(
+                f"unixcan: 11-bit ID out of range: {can_id:#x} (set is_extended_id=True?)"
+            )
+        if msg.is_remote_frame:
+            can_id |= _CAN_RTR_FLAG
+        if msg.is_error_frame:
+            can_id |= _CAN_ERR_FLAG
+        data = msg.data
+        n = len(data)
+        if msg.is_fd:
+            if not self.fd:
+                raise UnixCanOperationError("unixcan: CAN FD frame on a bus opened without fd=True")
+            if n > 64:
+                raise UnixCanOperationError(f"unixcan: CAN FD payload of {n} bytes (max 64)")
+            length = _FD_PADDED[n]
+            flags = _CANFD_FDF
+            if msg.bitrate_switch:
+                flags |= _CANFD_BRS
+            if msg.error_state_indicator:
+                flags |= _CANFD_ESI
+            pad = 64 - n
+        else:
+            if n > 8:
+                raise UnixCanOperationError(f"unixcan: classic CAN payload of {n} bytes (max 8)")
+            length = min(msg.dlc, 8) if msg.is_remote_frame else n
+            flags = 0
+            pad = 8 - n
+        head = _WIRE.pack(
+            _MAGIC, _VERSION, 0, self._id, seq, timestamp, can_id, length, flags, 0, 0
+        )
+        return head + bytes(data) + _ZEROS[:pad], self._cost(can_id, length, flags, msg.is_fd)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Send ``msg`` to every instance on the channel.
+
+        Blocks while a receiver's queue is full, for at most ``timeout`` seconds
+        in total (``None``: no limit, ``0``: never), then raises
+        :class:`UnixCanOperationError` naming the receivers that missed the frame.
+        """
+        self._check_open()
+        timestamp = msg.timestamp if self.preserve_timestamps else time.time()
+        deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+        with self._send_lock:
+            self._refresh_peers()
+            self._seq = (self._seq + 1) & 0xFFFFFFFFFFFFFFFF
+            datagram, (bits, busy) = self._encode(msg, self._seq, timestamp)
+            sock = self._sock
+            missed: list[str] = []
+            targets = list(self._peers)
+            if self.receive_own_messages:
+                targets.append(self.path)
+            for path in targets:
+                try:
+                    sock.sendto(datagram, socket.MSG_DONTWAIT, path)
+                except BlockingIOError:
+                    if not self._send_blocking(datagram, path, deadline):
+                        missed.append(path)
+                except ConnectionRefusedError:
+                    self._drop_peer(path, stale=True)
+                except FileNotFoundError:
+                    self._drop_peer(path, stale=False)
+                except OSError as exc:
+                    raise UnixCanOperationError(
+                        f"unixcan: send to {path} failed: {exc.strerror or exc}",
+                        error_code=exc.errno,
+                    ) from exc
+            self._frames_sent += 1
+            self._bits_sent += bits
+            self._busy_sent += busy
+        if missed:
+            who = ", ".join(os.path.basename(p) for p in missed)
+            raise UnixCanOperationError(
+                f"unixcan {self.channel_name}: frame not delivered to {who}: receive queue "
+                f"full for {timeout} s (a peer is not reading)",
+                error_code=errno.EAGAIN,
+            )
+
+    def _send_blocking(self, datagram: bytes, path: str, deadline: float | None) -> bool:
+        """Retry a send to a full receiver until ``deadline``; False if it timed out."""
+        sock = self._sock
+        if deadline is None:
+            wait = 0.0  # SO_SNDTIMEO 0 means block forever
+        else:
+            wait = deadline - time.monotonic()
+            if wait <= 0:
+                return False
+        if wait != self._snd_timeout:
+            seconds = int(wait)
+            micros = max(int((wait - seconds) * 1e6), 1 if seconds == 0 and wait > 0 else 0)
+            sock.setsockopt(
+                socket.SOL_SOCKET, socket.SO_SNDTIMEO, struct.pack("@ll", seconds, micros)
+            )
+            self._snd_timeout = wait
+        # The kernel sleeps in sendto until the receiver reads or SO_SNDTIMEO expires.
+        try:
+            sock.sendto(datagram, 0, path)
+        except BlockingIOError:
+            return False
+        except ConnectionRefusedError:
+            self._drop_peer(path, stale=True)
+        except FileNotFoundError:
+            self._drop_peer(path, stale=False)
+        except OSError as exc:
+            raise UnixCanOperationError(
+                f"unixcan: send to {path} failed: {exc.strerror or exc}", error_code=exc.errno
+            ) from exc
+        return True
+
+    # --- receive ----------------------------------------------------------
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        self._check_open()
+        datagram: bytes | None
+        try:
+            datagram = self._sock.recv(_FD_SIZE + 1, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            datagram = self._wait_recv(timeout)
+        except OSError as exc:
+            self._raise_recv_error(exc)
+        if datagram is None:
+            return None, False
+        if not datagram and self._closed:  # shutdown() from another thread
+            raise UnixCanOperationError("unixcan: bus was shut down while receiving")
+        return self._decode(datagram), False
+
+    def _wait_recv(self, timeout: float | None) -> bytes | None:
+        sock = self._sock
+        if timeout is not None and timeout <= 0:
+            return None
+        if self._busy_poll_s > 0:
+            # Poll for a short while before sleeping: waking a sleeping process
+            # costs tens of microseconds on a virtual machine, more than a reply takes.
+            spin = self._busy_poll_s if timeout is None else min(self._busy_poll_s, timeout)
+            start = time.perf_counter()
+            end = start + spin
+            recv = sock.recv
+            while time.perf_counter() < end:
+                try:
+                    return recv(_FD_SIZE + 1, socket.MSG_DONTWAIT)
+                except BlockingIOError:
+                    pass
+                except OSError as exc:
+                    self._raise_recv_error(exc)
+            if timeout is not None:
+                timeout -= time.perf_counter() - start
+        if timeout is None:
+            try:
+                datagram = sock.recv(_FD_SIZE + 1)  # blocking socket: sleeps in the kernel
+            except OSError as exc:
+                self._raise_recv_error(exc)
+            return datagram
+        deadline = time.monotonic() + timeout
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return None
+            # a fresh poll object per wait: one may not be polled from two threads
+            poller = select.poll()
+            poller.register(sock.fileno(), select.POLLIN)
+            if not poller.poll(remaining * 1000.0):
+                return None
+            try:
+                return sock.recv(_FD_SIZE + 1, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                continue  # another thread took it
+            except OSError as exc:
+                self._raise_recv_error(exc)
+
+    def _raise_recv_error(self, exc: OSError) -> NoReturn:
+        if self._closed:
+            raise UnixCanOperationError("unixcan: bus is shut down") from exc
+        raise UnixCanOperationError(
+            f"unixcan: receive failed: {exc.strerror or exc}", error_code=exc.errno
+        ) from exc
+
+    def _decode(self, datagram: bytes) -> can.Message | None:
+        size = len(datagram)
+        if size == _CLASSIC_SIZE:
+            is_fd = False
+        elif size == _FD_SIZE:
+            is_fd = True
+        else:
+            self._malformed_datagram(f"{size} bytes")
+            return None
+        magic, version, _, sender, seq, timestamp, can_id, length, flags, _, _ = _WIRE.unpack_from(
+            datagram
+        )
+        if magic != _MAGIC or version != _VERSION:
+            self._malformed_datagram(f"magic {magic!r} version {version}")
+            return None
+        if length > (64 if is_fd else 8):
+            self._malformed_datagram(f"payload length {length}")
+            return None
+        last = self._last_seq.get(sender)
+        if last is not None and seq != last + 1:
+            self._sequence_gap(sender, seq, last)
+        self._last_seq[sender] = seq
+        own = sender == self._id
+        self._frames_received += 1
+        if not own:  # own frames are already counted as sent
+            bits, busy = self._cost(can_id, length, flags, is_fd)
+            self._bits_received += bits
+            self._busy_received += busy
+        extended = bool(can_id & _CAN_EFF_FLAG)
+        error = bool(can_id & _CAN_ERR_FLAG)
+        remote = bool(can_id & _CAN_RTR_FLAG)
+        return can.Message(
+            timestamp=timestamp,
+            arbitration_id=can_id & (_CAN_EFF_MASK if extended or error else _CAN_SFF_MASK),
+            is_extended_id=extended,
+            is_remote_frame=remote,
+            is_error_frame=error,
+            channel=self.channel_name,
+            dlc=length,
+            data=None if remote else datagram[_HEADER_SIZE + 8 : _HEADER_SIZE + 8 + length],
+            is_fd=is_fd,
+            is_rx=not own,
+            bitrate_switch=bool(flags & _CANFD_BRS),
+            error_state_indicator=bool(flags & _CANFD_ESI),
+            check=False,
+        )
+
+    def _sequence_gap(self, sender: int, seq: int, last: int) -> None:
+        self._seq_gaps += 1
+        now = time.monotonic()
+        if now - self._last_warning >= 1.0:  # at most one line a second
+            self._last_warning = now
+            log.warning(
+                "unixcan %s: sequence gap from sender %08x: %d after %d (%d gaps so far)",
+                self.channel_name,
+                sender,
+                seq,
+                last,
+                self._seq_gaps,
+            )
+
+    def _malformed_datagram(self, what: str) -> None:
+        self._malformed += 1
+        now = time.monotonic()
+        if now - self._last_warning < 1.0:
+            return
+        self._last_warning = now
+        log.warning("unixcan %s: dropped a malformed datagram (%s)", self.channel_name, what)
+
+    # --- python-can API ---------------------------------------------------
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise UnixCanOperationError("unixcan: the bus is shut down")
+
+    def fileno(self) -> int:
+        """The receiving socket: readable when a frame is waiting (for select,
+        asyncio readers and :class:`can.Notifier`)."""
+        return self._sock.fileno()
+
+    @property
+    def state(self) -> BusState:
+        """Always ``BusState.ACTIVE``: there are no bus errors to become passive."""
+        return BusState.ACTIVE
+
+    @state.setter
+    def state(self, new_state: BusState) -> None:
+        raise NotImplementedError("unixcan has no bus state to set")
+
+    def shutdown(self) -> None:
+        """Leave the channel: remove the socket file and close the socket."""
+        if self._is_shutdown:
+            return
+        super().shutdown()
+        self._closed = True
+        atexit.unregister(self._at_exit)
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(self.path)
+        with contextlib.suppress(OSError):
+            self._sock.shutdown(socket.SHUT_RDWR)  # wakes a thread blocked in recv
+        self._sock.close()
+
+    @staticmethod
+    def _detect_available_configs() -> Sequence[AutoDetectedConfig]:
+        """Channels that exist in the default base directory."""
+        base = default_base_dir()
+        try:
+            names = sorted(os.listdir(base))
+        except OSError:
+            return []
+        return [
+            {"interface": "unixcan", "channel": name}
+            for name in names
+            if _CHANNEL_RE.fullmatch(name) and os.path.isdir(os.path.join(base, name))
+        ]
