@@ -214,12 +214,19 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ writing
 
-    def _send_commands(self, tau1: float, tau2: float, mode1: int, mode2: int) -> None:
+    def _send_commands(self, tau1: float, tau2: float, mode1: int, mode2: int) -> float:
+        """Hand both commands to the bus; returns the wall time just before the second.
+
+        That instant bounds when the cycle's commands were out: a peer that
+        waits for both (lockstep) cannot answer before it.
+        """
         m1, m2 = self._msg1, self._msg2
         m1.data = bytearray(self._cmd1.pack(tau1, mode1))
         m2.data = bytearray(self._cmd2.pack(tau2, mode2))
         self.bus.send(m1)
+        wall = time.time()
         self.bus.send(m2)
+        return wall
 
     def _send_heartbeat(self) -> None:
         data = self._hb.pack(int(_HEARTBEAT_STATE[self.phase]))
@@ -307,14 +314,14 @@ class ControlLoop:
                 self._k_run += 1
             t = self._k_run * self.period
             tau1, tau2 = ctrl.step(t, counts)
-            self._send_commands(tau1, tau2, 1, 1 if self.dual else 0)
+            wall = self._send_commands(tau1, tau2, 1, 1 if self.dual else 0)
             sent = time.perf_counter()
             lg = self.log
             i = lg.n
             if i < lg.capacity:
                 lg.rx[i] = rx_time
                 lg.sent[i] = sent
-                lg.sent_wall[i] = time.time()
+                lg.sent_wall[i] = wall
                 lg.bus_ts[i] = bus_ts
                 lg.counts[i] = counts if counts is not None else np.iinfo(np.int64).min
                 lg.k[i] = self._k_run
