@@ -193,8 +193,7 @@ def _scenario_with_rate(name: str, rate: float | None) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dadhil.report import save_json
-    from dadhil.rtloop import LoopFault, LoopOptions, open_bus, run_controller
+    from dadhil.rtloop import LoopOptions, open_bus, run_controller
 
     scenario = load_scenario(_scenario_with_rate(args.scenario, args.rate))
     duration = args.duration if args.duration is not None else scenario.duration_s
@@ -206,23 +205,28 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     bus = open_bus(args.interface, args.channel, args.bitrate)
     try:
-        summary = run_controller(bus, scenario, options, dashboard=not args.quiet)
-    except LoopFault as exc:
-        print(f"dadhil: fault: {exc}", file=sys.stderr)
-        return EXIT_FAULT
+        summary = run_controller(bus, scenario, options, dashboard=not args.quiet).result
     finally:
         bus.shutdown()
+    return _finish(args, f"dadhil run: {scenario.name}", summary)
+
+
+def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> int:
+    """Write the JSON (also after a fault: nothing recorded is lost), print, exit code."""
+    from dadhil.report import save_json
+
     if args.json:
         save_json(Path(args.json), summary)
     if not args.quiet:
-        _print_loop_summary(f"dadhil run: {scenario.name}", summary)
+        _print_loop_summary(title, summary)
+    if summary.get("cause"):
+        print(f"dadhil: fault: {summary['cause']}", file=sys.stderr)
+        return EXIT_FAULT
     return 0
 
 
 def cmd_hil(args: argparse.Namespace) -> int:
     from dadhil.hil import HilOptions, run_hil
-    from dadhil.report import save_json
-    from dadhil.rtloop import LoopFault
 
     if (args.interface is None) != (args.channel is None):
         raise DadhilError("give both -i and -c, or neither (a private unixcan bus)")
@@ -239,16 +243,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
         cpu=args.cpu,
         emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
     )
-    try:
-        summary = run_hil(opts)
-    except LoopFault as exc:
-        print(f"dadhil: fault: {exc}", file=sys.stderr)
-        return EXIT_FAULT
-    if args.json:
-        save_json(Path(args.json), summary)
-    if not args.quiet:
-        _print_loop_summary(f"dadhil hil: {summary['scenario']} ({args.timing})", summary)
-    return 0
+    summary = run_hil(opts).summary
+    return _finish(args, f"dadhil hil: {summary['scenario']} ({args.timing})", summary)
 
 
 def cmd_emulate(args: argparse.Namespace) -> int:

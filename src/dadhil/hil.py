@@ -29,8 +29,8 @@ from pathlib import Path
 from typing import Any
 
 from dadhil.config import Scenario, load_scenario
-from dadhil.errors import BusError, DadhilError
-from dadhil.rtloop import LoopFault, LoopOptions, open_bus, run_controller
+from dadhil.errors import DadhilError
+from dadhil.rtloop import ControlLoop, LoopOptions, open_bus, run_controller
 
 PR_SET_PDEATHSIG = 1
 
@@ -115,8 +115,19 @@ def _tail(path: Path, lines: int = 3) -> str:
     return " | ".join(text[-lines:])
 
 
-def run_hil(opts: HilOptions) -> dict[str, Any]:
-    """Run the HIL demo; returns the controller summary (with the emulator's) or raises."""
+@dataclass
+class HilResult:
+    summary: dict[str, Any]  # controller summary, with the emulator's under "emulator"
+    loop: ControlLoop  # per-cycle records in .log
+
+    @property
+    def cause(self) -> str | None:
+        cause = self.summary.get("cause")
+        return None if cause is None else str(cause)
+
+
+def run_hil(opts: HilOptions) -> HilResult:
+    """Run the HIL demo; the summary's ``cause`` says why it ended in SAFE, if it did."""
     scenario: Scenario = load_scenario(opts.scenario)  # validate before starting anything
     work = Path(tempfile.mkdtemp(prefix="dadhil-hil-"))  # 0700
     try:
@@ -148,22 +159,19 @@ def run_hil(opts: HilOptions) -> dict[str, Any]:
         ) as child:
             bus = open_bus(interface, channel, opts.bitrate, **bus_kwargs)
             try:
-                summary = run_controller(bus, scenario, options, dashboard=opts.dashboard)
-            except LoopFault as exc:
-                code = child.poll()
-                if code is not None and code != 0:
-                    detail = _tail(work / "emulator.log")
-                    raise LoopFault(f"{exc} (emulator exited {code}: {detail})") from None
-                raise
-            except BusError:
-                raise
+                loop = run_controller(bus, scenario, options, dashboard=opts.dashboard)
             finally:
                 bus.shutdown()
+            summary = loop.result
+            code = child.poll()
+            if summary.get("cause") and code not in (None, 0):
+                detail = _tail(work / "emulator.log")
+                summary["cause"] = f"{summary['cause']} (emulator exited {code}: {detail})"
         emu = work / "emulator.json"
         if emu.exists():
             with contextlib.suppress(ValueError, OSError):
                 summary["emulator"] = json.loads(emu.read_text())
         summary["timing"] = opts.timing
-        return summary
+        return HilResult(summary, loop)
     finally:
         shutil.rmtree(work, ignore_errors=True)

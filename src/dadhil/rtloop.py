@@ -65,14 +65,9 @@ from dadhil.codec import (
 from dadhil.config import Scenario
 from dadhil.controller import Controller, build_controller
 from dadhil.encoder import counts_to_rad
-from dadhil.errors import DadhilError
 from dadhil.metrics import tracking_metrics
 
 log = logging.getLogger("dadhil.run")
-
-
-class LoopFault(DadhilError):
-    """The loop ended in SAFE; the message names the cause."""
 
 
 class Phase(enum.Enum):
@@ -157,7 +152,7 @@ def _percentile(values: np.ndarray, q: float) -> float:
 
 
 class ControlLoop:
-    """One controller on one bus; :meth:`run` returns the summary or raises LoopFault."""
+    """One controller on one bus; :meth:`run` returns the summary (with the SAFE cause)."""
 
     def __init__(
         self,
@@ -208,6 +203,9 @@ class ControlLoop:
         self._started_wall = time.perf_counter()
         self._safe_since: float | None = None
         self._armed_k = 0  # cycles since both drives reported ARMED (READY phase)
+        self._safe_wall: float | None = None
+        self._last_enc_wall: float | None = None
+        self.result: dict[str, Any] = {}
         self._enc_counter = self.codec.counter_reader("ENC_POS")
         self._last_counter: int | None = None
         self._hb_cycles = max(1, round(options.heartbeat_period_s / self.period))
@@ -260,6 +258,7 @@ class ControlLoop:
         if self.phase is Phase.SAFE:
             return
         self.cause = self.cause or cause
+        self._safe_wall = time.time()
         log.error("SAFE: %s", cause)
         self._set_phase(Phase.SAFE)
         self._safe_since = time.perf_counter()
@@ -362,7 +361,11 @@ class ControlLoop:
     # --------------------------------------------------------------------- run
 
     def run(self) -> dict[str, Any]:
-        """Run to the end of the scenario or to SAFE; return the summary or raise LoopFault."""
+        """Run to the end of the scenario or to SAFE and return the summary.
+
+        A run that ended in SAFE has its cause in ``summary["cause"]`` (None
+        otherwise); the caller decides how to exit. Nothing recorded is lost.
+        """
         opt = self.options
         period = self.period
         enc_timeout = opt.encoder_timeout_periods * period
@@ -474,10 +477,8 @@ class ControlLoop:
         finally:
             gc.enable()
             gc.unfreeze()
-        summary = self.summary()
-        if self.cause is not None:
-            raise LoopFault(self.cause)
-        return summary
+        self.result = self.summary()
+        return self.result
 
     def _safe_step(self, now: float) -> bool:
         """Repeat the disarm every period; ESTOP if unconfirmed. True when SAFE is complete."""
@@ -500,6 +501,7 @@ class ControlLoop:
 
     def _enc_tick(self, rx_time: float) -> None:
         self._last_enc_rx = rx_time
+        self._last_enc_wall = time.time()
         self._k_enc += 1
 
     def _after_cycle(self) -> None:
@@ -543,6 +545,8 @@ class ControlLoop:
             "sequence_gaps": self._counter_gaps,
             "rejected": self.rx.stats.by_reason(),
             "estop_sent": self._estop_sent,
+            "safe_entered_wall": self._safe_wall,
+            "last_encoder_wall": self._last_enc_wall,
         }
         if n:
             lat = (lg.sent[:n] - lg.rx[:n]) * 1e6
@@ -684,8 +688,12 @@ def run_controller(
     options: LoopOptions,
     *,
     dashboard: bool = False,
-) -> dict[str, Any]:
-    """Run one controller on ``bus`` with signal handling and the optional dashboard."""
+) -> ControlLoop:
+    """Run one controller on ``bus`` with signal handling and the optional dashboard.
+
+    Returns the finished loop: ``.result`` is the summary, ``.log`` the per-cycle
+    records, ``.cause`` why it went SAFE (None after a clean run).
+    """
     loop = ControlLoop(bus, scenario, options)
     if options.realtime:
         for w in apply_realtime(options.cpu):
@@ -698,7 +706,8 @@ def run_controller(
         sys.setswitchinterval(1e-4)  # the drawing thread must yield the GIL to the loop fast
         thread = run_dashboard(loop, stop)
     try:
-        return loop.run()
+        loop.run()
+        return loop
     finally:
         stop.set()
         if thread is not None:
