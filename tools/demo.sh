@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
-# Set up (if needed) and run the main job. Until the real-time HIL loop lands, the main
-# job is the offline ablation on the paper scenario: out/compare.{md,json,png}.
+# Set up (if needed) and run the main job: the HIL demo. The firmware emulator runs as a
+# separate process on a private unixcan bus, the real-time controller drives it at 1 kHz
+# for the paper scenario, and both stop cleanly; the summary goes to out/hil.json.
+#
+# --encoder-timeout-ms 25: shared VMs like this one stall processes for several ms at
+# times (see README), which the rig default of 3 periods would turn into a SAFE stop.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
     python3 -m venv .venv
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check -e .
-.venv/bin/dadhil compare --scenario paper --out out "$@"
+mkdir -p out
+.venv/bin/dadhil hil --scenario paper --duration 10 --encoder-timeout-ms 25 --json out/hil.json "$@"

@@ -152,13 +152,13 @@ def _timing_table(summary: dict[str, Any]) -> Table:
     table.add_column("value", justify="right")
     rows = [
         ("cycles", "cycles", "{:d}"),
-        ("latency p50 [us]", "latency_p50_us", "{:.0f}"),
-        ("latency p99 [us]", "latency_p99_us", "{:.0f}"),
-        ("latency max [us]", "latency_max_us", "{:.0f}"),
+        ("latency p50 (us)", "latency_p50_us", "{:.0f}"),
+        ("latency p99 (us)", "latency_p99_us", "{:.0f}"),
+        ("latency max (us)", "latency_max_us", "{:.0f}"),
         ("missed cycles", "missed_cycles", "{:d}"),
-        ("encoder interval p50 [us]", "enc_interval_p50_us", "{:.0f}"),
-        ("encoder jitter p99 [us]", "enc_jitter_p99_us", "{:.0f}"),
-        ("command jitter p99 [us]", "cmd_jitter_p99_us", "{:.0f}"),
+        ("encoder interval p50 (us)", "enc_interval_p50_us", "{:.0f}"),
+        ("encoder jitter p99 (us)", "enc_jitter_p99_us", "{:.0f}"),
+        ("command jitter p99 (us)", "cmd_jitter_p99_us", "{:.0f}"),
         ("lost encoder frames", "lost_encoder_frames", "{:d}"),
     ]
     for label, key, pattern in rows:
@@ -193,7 +193,7 @@ def _scenario_with_rate(name: str, rate: float | None) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dadhil.rtloop import LoopOptions, open_bus, run_controller
+    from dadhil.rtloop import LoopOptions, encoder_timeout_periods, open_bus, run_controller
 
     scenario = load_scenario(_scenario_with_rate(args.scenario, args.rate))
     duration = args.duration if args.duration is not None else scenario.duration_s
@@ -201,7 +201,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         duration_s=duration,
         realtime=args.rt,
         cpu=args.cpu,
-        encoder_timeout_periods=3.0 if args.timing == "realtime" else 1000.0,
+        encoder_timeout_periods=encoder_timeout_periods(
+            args.encoder_timeout_ms, scenario.period_s, args.timing
+        ),
     )
     bus = open_bus(args.interface, args.channel, args.bitrate)
     try:
@@ -242,15 +244,10 @@ def cmd_hil(args: argparse.Namespace) -> int:
         realtime=args.rt,
         cpu=args.cpu,
         emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
+        encoder_timeout_ms=args.encoder_timeout_ms,
     )
     summary = run_hil(opts).summary
     return _finish(args, f"dadhil hil: {summary['scenario']} ({args.timing})", summary)
-
-
-def cmd_emulate(args: argparse.Namespace) -> int:
-    from firmware_sim.__main__ import main as emulator_main
-
-    return int(emulator_main(args.emulator_args))
 
 
 class _Parser(argparse.ArgumentParser):
@@ -305,6 +302,11 @@ def build_parser() -> argparse.ArgumentParser:
             default="realtime",
             help="lockstep: the emulator advances one period per command pair",
         )
+        p.add_argument(
+            "--encoder-timeout-ms",
+            type=float,
+            help="SAFE after this long without a valid ENC_POS (default: 3 periods)",
+        )
         p.add_argument("--rt", action="store_true", help="SCHED_FIFO and CPU affinity")
         p.add_argument("--cpu", type=int, help="with --rt: the CPU to pin to")
         p.add_argument("--json", metavar="OUT.json", help="write the summary")
@@ -316,18 +318,20 @@ def build_parser() -> argparse.ArgumentParser:
             )  # fmt: skip
         p.set_defaults(func=cmd_run if name == "run" else cmd_hil)
 
-    emu = sub.add_parser(
-        "emulate", help="the firmware emulator (python -m firmware_sim); args pass through",
-        add_help=False,
-    )  # fmt: skip
-    emu.add_argument("emulator_args", nargs=argparse.REMAINDER)
-    emu.set_defaults(func=cmd_emulate)
+    sub.add_parser(
+        "emulate", help="the firmware emulator (python -m firmware_sim); see dadhil emulate -h"
+    )
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    if args_list[:1] == ["emulate"]:  # its options are the emulator's own: hand them over whole
+        from firmware_sim.__main__ import main as emulator_main
+
+        return int(emulator_main(args_list[1:], prog="dadhil emulate"))
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(args_list)
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)

@@ -231,6 +231,20 @@ class Scenario:
     def period_s(self) -> float:
         return 1.0 / self.loop.rate_hz
 
+    @property
+    def preload_nm(self) -> float:
+        """Drive torque both motors push at t = 0: the bias for a dual drive, else none."""
+        c = self.controller
+        return c.bias_nm if c.drive == "dual" else 0.0
+
+    def load_torque_nm(self, t: float) -> float:
+        """External load torque (load side, N m) at scenario time ``t``: the steps so far.
+
+        A step acts from the first sample at or after its time (1e-12 s tolerance
+        for times that are sums of periods).
+        """
+        return float(sum((ev.torque_nm for ev in self.disturbances if t >= ev.time_s - 1e-12), 0.0))
+
 
 _SECTIONS: dict[str, type] = {
     "plant": PlantConfig,
@@ -304,6 +318,15 @@ def _build(cls: type, table: Any, source: str, where: str) -> Any:
     return cls(**values)
 
 
+def build_fault(table: Any, source: str, where: str = "fault") -> FaultConfig:
+    """One ``[[fault]]`` table (or its command-line form) validated like a scenario file."""
+    fault: FaultConfig = _build(FaultConfig, table, source, where)
+    needs_message = fault.kind in ("drop", "delay", "corrupt_crc", "counter_freeze")
+    if needs_message and not fault.message:
+        raise ConfigError(f"{source}: {where}.message: kind {fault.kind!r} needs a message name")
+    return fault
+
+
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)
     for key, value in over.items():
@@ -369,11 +392,7 @@ def load_scenario(name_or_path: str) -> Scenario:
     faults_raw = raw.get("fault", [])
     if not isinstance(faults_raw, list):
         raise ConfigError(f"{source}: fault must be an array of tables ([[fault]])")
-    faults = tuple(_build(FaultConfig, f, source, f"fault[{i}]") for i, f in enumerate(faults_raw))
-    for i, f in enumerate(faults):
-        needs_message = f.kind in ("drop", "delay", "corrupt_crc", "counter_freeze")
-        if needs_message and not f.message:
-            raise ConfigError(f"{source}: fault[{i}].message: kind {f.kind!r} needs a message name")
+    faults = tuple(build_fault(f, source, f"fault[{i}]") for i, f in enumerate(faults_raw))
     duration = raw.get("duration_s", 10.0)
     if (
         isinstance(duration, bool)

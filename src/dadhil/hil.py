@@ -30,7 +30,13 @@ from typing import Any
 
 from dadhil.config import Scenario, load_scenario
 from dadhil.errors import DadhilError
-from dadhil.rtloop import ControlLoop, LoopOptions, open_bus, run_controller
+from dadhil.rtloop import (
+    ControlLoop,
+    LoopOptions,
+    encoder_timeout_periods,
+    open_bus,
+    run_controller,
+)
 
 PR_SET_PDEATHSIG = 1
 
@@ -56,14 +62,26 @@ class HilOptions:
     realtime: bool = False
     cpu: int | None = None
     emulator_args: tuple[str, ...] = ()
+    encoder_timeout_ms: float | None = None
 
 
 def scenario_override(base: str, rate_hz: float | None, timing: str) -> str:
-    """TOML of a scenario that inherits ``base`` and sets the run's overrides."""
+    """TOML of a scenario that inherits ``base`` and sets the run's overrides.
+
+    A new loop rate keeps the base's command delay unless that is longer than
+    the new period, which it then becomes (the design supports one period).
+    """
     ref = base if not (base.endswith(".toml") or Path(base).exists()) else str(Path(base).resolve())
-    lines = [f"base = {json.dumps(ref)}", "[emulator]", f"timing = {json.dumps(timing)}"]
+    name = load_scenario(base).name
+    lines = [
+        f"base = {json.dumps(ref)}",
+        f"name = {json.dumps(name)}",
+        "[emulator]",
+        f"timing = {json.dumps(timing)}",
+    ]
     if rate_hz is not None:
-        lines += ["[loop]", f"rate_hz = {rate_hz!r}"]
+        delay = min(load_scenario(base).loop.command_delay_s, 1.0 / rate_hz)
+        lines += ["[loop]", f"rate_hz = {rate_hz!r}", f"command_delay_s = {delay!r}"]
     return "\n".join(lines) + "\n"
 
 
@@ -130,6 +148,7 @@ def run_hil(opts: HilOptions) -> HilResult:
     """Run the HIL demo; the summary's ``cause`` says why it ended in SAFE, if it did."""
     scenario: Scenario = load_scenario(opts.scenario)  # validate before starting anything
     work = Path(tempfile.mkdtemp(prefix="dadhil-hil-"))  # 0700
+    cleanup = [work]
     try:
         scenario_file = work / "scenario.toml"
         scenario_file.write_text(scenario_override(opts.scenario, opts.rate_hz, opts.timing))
@@ -138,8 +157,13 @@ def run_hil(opts: HilOptions) -> HilResult:
         bus_kwargs: dict[str, Any] = {}
         if opts.interface is None:
             interface, channel = "unixcan", "hil"
-            base = work / "bus"
-            base.mkdir(mode=0o700)
+            # A Unix socket path has at most 107 bytes: keep the bus directory short.
+            if len(str(work)) <= 60:
+                base = work / "bus"
+                base.mkdir(mode=0o700)
+            else:
+                base = Path(tempfile.mkdtemp(prefix="dadhil-bus-", dir="/tmp"))
+                cleanup.append(base)
             env["DADHIL_UNIXCAN_DIR"] = str(base)
             bus_kwargs["base_dir"] = str(base)
         else:
@@ -152,7 +176,9 @@ def run_hil(opts: HilOptions) -> HilResult:
             duration_s=duration,
             realtime=opts.realtime,
             cpu=opts.cpu,
-            encoder_timeout_periods=3.0 if opts.timing == "realtime" else 1000.0,
+            encoder_timeout_periods=encoder_timeout_periods(
+                opts.encoder_timeout_ms, scenario.period_s, opts.timing
+            ),
         )
         with emulator_process(
             scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args
@@ -171,7 +197,11 @@ def run_hil(opts: HilOptions) -> HilResult:
         if emu.exists():
             with contextlib.suppress(ValueError, OSError):
                 summary["emulator"] = json.loads(emu.read_text())
+                per_mesh = summary["emulator"].get("gap_crossings_per_mesh")
+                if per_mesh is not None:  # from the emulator's truth plant
+                    summary["gap_crossings"] = int(sum(per_mesh))
         summary["timing"] = opts.timing
         return HilResult(summary, loop)
     finally:
-        shutil.rmtree(work, ignore_errors=True)
+        for path in cleanup:
+            shutil.rmtree(path, ignore_errors=True)

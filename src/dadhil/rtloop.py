@@ -65,6 +65,7 @@ from dadhil.codec import (
 from dadhil.config import Scenario
 from dadhil.controller import Controller, build_controller
 from dadhil.encoder import counts_to_rad
+from dadhil.errors import DadhilError
 from dadhil.metrics import tracking_metrics
 
 log = logging.getLogger("dadhil.run")
@@ -110,6 +111,7 @@ class CycleLog:
     rx: np.ndarray = field(init=False)
     sent: np.ndarray = field(init=False)
     sent_wall: np.ndarray = field(init=False)  # time.time(), comparable to bus timestamps
+    done_wall: np.ndarray = field(init=False)  # time.time() once both commands were out
     bus_ts: np.ndarray = field(init=False)
     counts: np.ndarray = field(init=False)
     k: np.ndarray = field(init=False)
@@ -120,7 +122,18 @@ class CycleLog:
     n: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("rx", "sent", "sent_wall", "bus_ts", "u", "tau1", "tau2", "disturbance"):
+        names = (
+            "rx",
+            "sent",
+            "sent_wall",
+            "done_wall",
+            "bus_ts",
+            "u",
+            "tau1",
+            "tau2",
+            "disturbance",
+        )
+        for name in names:
             setattr(self, name, np.zeros(self.capacity))
         self.counts = np.zeros(self.capacity, dtype=np.int64)
         self.k = np.zeros(self.capacity, dtype=np.int64)
@@ -315,12 +328,14 @@ class ControlLoop:
             tau1, tau2 = ctrl.step(t, counts)
             wall = self._send_commands(tau1, tau2, 1, 1 if self.dual else 0)
             sent = time.perf_counter()
+            done_wall = time.time()
             lg = self.log
             i = lg.n
             if i < lg.capacity:
                 lg.rx[i] = rx_time
                 lg.sent[i] = sent
                 lg.sent_wall[i] = wall
+                lg.done_wall[i] = done_wall
                 lg.bus_ts[i] = bus_ts
                 lg.counts[i] = counts if counts is not None else np.iinfo(np.int64).min
                 lg.k[i] = self._k_run
@@ -397,13 +412,9 @@ class ControlLoop:
                     if now - self._last_hb >= 2.0 * opt.heartbeat_period_s:
                         self._send_heartbeat()  # fallback while no encoder frames come
                     if self._last_enc_rx is not None:
-                        if now - self._last_enc_rx > enc_timeout and self.phase is not Phase.INIT:
-                            self.enter_safe(
-                                f"encoder timeout: no valid ENC_POS for "
-                                f"{(now - self._last_enc_rx) * 1e3:.1f} ms "
-                                f"({opt.encoder_timeout_periods:g} periods)"
-                            )
-                            continue
+                        # Declared only when the bus has nothing queued (below): a frame
+                        # that waits in our queue while this process was not scheduled
+                        # is late, not missing.
                         wait = max(0.0, self._last_enc_rx + enc_timeout - now) + 1e-4
                     else:
                         if now - self._started_wall > opt.start_timeout_s:
@@ -426,6 +437,17 @@ class ControlLoop:
                         continue
                 msg = bus.recv(wait)
                 if msg is None:
+                    last = self._last_enc_rx
+                    now = time.perf_counter()
+                    if (
+                        last is not None
+                        and now - last > enc_timeout
+                        and self.phase not in (Phase.INIT, Phase.SAFE)
+                    ):
+                        self.enter_safe(
+                            f"encoder timeout: no valid ENC_POS for {(now - last) * 1e3:.1f} ms "
+                            f"({opt.encoder_timeout_periods:g} periods)"
+                        )
                     continue
                 rx_time = time.perf_counter()
                 fid = msg.arbitration_id
@@ -550,9 +572,13 @@ class ControlLoop:
         }
         if n:
             lat = (lg.sent[:n] - lg.rx[:n]) * 1e6
+            # From the frame's bus timestamp (kernel receive time on SocketCAN, the
+            # sender's send time on unixcan): includes any time it waited in our queue.
+            lat_bus = (lg.done_wall[:n] - lg.bus_ts[:n]) * 1e6
             # Missed: the next frame was on the bus before this cycle's commands went out.
             missed = int(np.sum(lg.bus_ts[1:n] < lg.sent_wall[: n - 1]))
             enc_iv = np.diff(lg.rx[:n]) * 1e6
+            limit_us = self.options.encoder_timeout_periods * self.period * 1e6
             cmd_iv = np.diff(lg.sent[:n]) * 1e6
             per_us = self.period * 1e6
             counts = lg.counts[:n]
@@ -574,9 +600,15 @@ class ControlLoop:
                     "latency_p50_us": _percentile(lat, 50),
                     "latency_p99_us": _percentile(lat, 99),
                     "latency_max_us": float(np.max(lat)),
+                    "latency_from_bus_p50_us": _percentile(lat_bus, 50),
+                    "latency_from_bus_p99_us": _percentile(lat_bus, 99),
+                    "latency_from_bus_max_us": float(np.max(lat_bus)),
                     "missed_cycles": missed,
                     "missed_fraction": missed / n,
                     "enc_interval_p50_us": _percentile(enc_iv, 50),
+                    "enc_interval_max_us": float(np.max(enc_iv)) if enc_iv.size else 0.0,
+                    "enc_gaps_over_3_periods": int(np.sum(enc_iv > 3e6 * self.period)),
+                    "encoder_timeout_us": limit_us,
                     "enc_jitter_p99_us": _percentile(np.abs(enc_iv - per_us), 99),
                     "cmd_interval_p50_us": _percentile(cmd_iv, 50),
                     "cmd_jitter_p99_us": _percentile(np.abs(cmd_iv - per_us), 99),
@@ -589,6 +621,19 @@ class ControlLoop:
 def _fault_names(fault: DriveFault) -> str:
     names = [f.name for f in DriveFault if f.value and fault & f and f.name]
     return "|".join(names) if names else "no fault bit"
+
+
+def encoder_timeout_periods(timeout_ms: float | None, period_s: float, timing: str) -> float:
+    """The encoder timeout in periods: 3 by default (DESIGN.md), or ``timeout_ms``.
+
+    In lockstep the emulator only answers our commands, so wall-clock silence
+    means a slow machine, not a dead encoder: the default there is 10 s.
+    """
+    if timeout_ms is not None:
+        if timeout_ms <= 0:
+            raise DadhilError(f"--encoder-timeout-ms {timeout_ms:g}: must be positive")
+        return timeout_ms * 1e-3 / period_s
+    return 3.0 if timing == "realtime" else 10.0 / period_s
 
 
 def apply_realtime(cpu: int | None) -> list[str]:

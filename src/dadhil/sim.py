@@ -64,10 +64,7 @@ class SimResult:
 
 def load_torque_schedule(scenario: Scenario, t: FloatArray) -> FloatArray:
     """External load torque (load side, N m) at each sample time."""
-    load = np.zeros_like(t)
-    for ev in scenario.disturbances:
-        load[t >= ev.time_s - 1e-12] += ev.torque_nm
-    return load
+    return np.array([scenario.load_torque_nm(float(tk)) for tk in t])
 
 
 def simulate(
@@ -81,8 +78,7 @@ def simulate(
     period = scenario.period_s
     n = round(scenario.duration_s / period)
     params = plant_params(scenario.plant, scenario.drive)
-    dual = scenario.controller.drive == "dual"
-    x = initial_state(scenario.plant, scenario.drive, scenario.controller.bias_nm if dual else 0.0)
+    x = initial_state(scenario.plant, scenario.drive, scenario.preload_nm)
     advance(x.copy(), params, 0.0, 0.0, 0.0, 1)  # compile (or load the cache) before timing
 
     t = np.arange(n) * period

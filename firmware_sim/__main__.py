@@ -1,0 +1,273 @@
+"""Command line of the firmware emulator.
+
+    python -m firmware_sim -i unixcan -c bench0 --scenario paper
+    python -m firmware_sim -i socketcan -c vcan0 --timing lockstep --duration 10
+    python -m firmware_sim -i unixcan -c bench0 --fault drop:message=ENC_POS,probability=0.01
+
+The bus options follow python-can's conventions (``-i/--interface``,
+``-c/--channel``, ``-b/--bitrate``; left out, python-can's own configuration
+decides). ``--fault KIND:key=value,...`` takes the fields of a ``[[fault]]``
+table and adds to the scenario's faults. The emulator runs until SIGINT or
+SIGTERM, or for ``--duration`` seconds of plant time; then it prints a summary
+on stdout (and as JSON with ``--summary-json``), leaves the bus (a unixcan
+socket is removed) and exits 0. A bad option, scenario, fault or bus ends as
+one line on stderr and exit status 2.
+
+:func:`main` and :func:`build_parser` are reusable (``dadhil emulate``
+delegates to them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import can
+
+from dadhil.codec import Codec
+from dadhil.config import FaultConfig, Scenario, load_scenario
+from dadhil.errors import ConfigError, DadhilError
+from firmware_sim.emulator import (
+    RELEASE_MODES,
+    Emulator,
+    format_summary,
+    install_signal_handlers,
+)
+from firmware_sim.faults import parse_fault_option, validate_faults
+
+EXIT_USAGE = 2
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+
+log = logging.getLogger("firmware_sim")
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error (``prog: error: ...``) and exit status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of the emulator (``prog`` names it in messages and help)."""
+    parser = _Parser(
+        prog=prog or "python -m firmware_sim",
+        description="Firmware emulator: the ENC, DRV1 and DRV2 nodes and the backlash plant "
+        "on a CAN bus, speaking the dadhil DBC.",
+    )
+    bus = parser.add_argument_group("bus (python-can conventions)")
+    bus.add_argument("-i", "--interface", help="python-can interface, e.g. unixcan, socketcan")
+    bus.add_argument("-c", "--channel", help="channel, e.g. bench0 (unixcan), vcan0, can0")
+    bus.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s")
+    bus.add_argument(
+        "--bus-kwarg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra keyword argument of can.Bus (repeatable)",
+    )
+    run = parser.add_argument_group("run")
+    run.add_argument("--scenario", default="paper", help="packaged scenario name or TOML file")
+    run.add_argument("--dbc", help="CAN database (default: the packaged dadhil.dbc)")
+    run.add_argument(
+        "--timing",
+        choices=("realtime", "lockstep"),
+        help="wall clock, or one period per received command pair (default: the scenario's)",
+    )
+    run.add_argument(
+        "--duration",
+        type=float,
+        metavar="S",
+        help="stop after S seconds of plant time (default: run until SIGINT/SIGTERM)",
+    )
+    run.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="KIND:key=value,...",
+        help="inject a fault, fields as in [[fault]] (repeatable), "
+        "e.g. drop:message=ENC_POS,probability=0.01",
+    )
+    run.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    run.add_argument(
+        "--release",
+        choices=RELEASE_MODES,
+        default="running",
+        help="when the rig's brake lets the pendulum go: on the controller's RUNNING "
+        "heartbeat (default), when a drive is first armed, or at start",
+    )
+    run.add_argument(
+        "--preload",
+        type=float,
+        metavar="NM",
+        help="drive preload of the held initial state, N m "
+        "(default: the scenario's bias for a dual drive, 0 for a single one)",
+    )
+    run.add_argument(
+        "--spin-us",
+        type=float,
+        default=150.0,
+        metavar="US",
+        help="realtime: busy-wait this long before each encoder deadline (default 150)",
+    )
+    run.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="realtime: run with SCHED_FIFO priority N (needs the privilege; 0: off)",
+    )
+    out = parser.add_argument_group("output")
+    out.add_argument("--log-level", choices=LOG_LEVELS, default="INFO", type=str.upper)
+    out.add_argument("--summary-json", type=Path, metavar="PATH", help="write the summary here")
+    return parser
+
+
+def _configure_logging(level: str) -> None:
+    logging.basicConfig(
+        level=logging.WARNING, stream=sys.stderr, format="%(name)s %(levelname)s: %(message)s"
+    )
+    log.setLevel(level)
+
+
+def _scenario(args: argparse.Namespace, codec: Codec) -> Scenario:
+    scenario = load_scenario(args.scenario)
+    cli_faults: list[FaultConfig] = [parse_fault_option(text) for text in args.fault]
+    labels = [f"{scenario.source}: fault[{i}]" for i in range(len(scenario.faults))]
+    labels += [f"--fault {text}" for text in args.fault]
+    faults = (*scenario.faults, *cli_faults)
+    validate_faults(faults, codec.messages, labels)
+    emulator = scenario.emulator
+    if args.timing is not None:
+        emulator = dataclasses.replace(emulator, timing=args.timing)
+    changes: dict[str, Any] = {"emulator": emulator, "faults": faults}
+    if args.seed is not None:
+        if args.seed < 0:
+            raise ConfigError(f"--seed {args.seed}: expected a non-negative integer")
+        changes["seed"] = args.seed
+    return dataclasses.replace(scenario, **changes)
+
+
+def _check_numbers(args: argparse.Namespace, scenario: Scenario) -> None:
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError(f"--duration {args.duration}: expected a positive number of seconds")
+    if not 0 <= args.spin_us < 1e6 / scenario.loop.rate_hz:
+        raise ConfigError(f"--spin-us {args.spin_us}: expected 0 <= US < one encoder period")
+    limit = scenario.drive.torque_limit_nm
+    if args.preload is not None and not 0 <= args.preload <= limit:
+        raise ConfigError(
+            f"--preload {args.preload}: expected 0 <= NM <= drive.torque_limit_nm ({limit:g})"
+        )
+
+
+def _open_bus(args: argparse.Namespace) -> can.BusABC:
+    kwargs: dict[str, Any] = {}
+    for item in args.bus_kwarg:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            raise ConfigError(f"--bus-kwarg {item!r}: expected KEY=VALUE")
+        kwargs[key] = can.util.cast_from_string(value)
+    if args.bitrate is not None:
+        kwargs["bitrate"] = args.bitrate
+    where = f"-i {args.interface} -c {args.channel}"
+    try:
+        return can.Bus(interface=args.interface, channel=args.channel, **kwargs)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
+        if args.interface is None and isinstance(exc, can.CanInterfaceNotImplementedError):
+            raise ConfigError(
+                "no CAN interface: give -i INTERFACE -c CHANNEL (e.g. -i unixcan -c bench0) "
+                "or configure one for python-can"
+            ) from None
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise ConfigError(f"cannot open the CAN bus ({where}): {reason}") from None
+
+
+def _set_rt_priority(priority: int) -> None:
+    if priority <= 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        log.warning("--rt-priority %d not applied: %s", priority, exc)
+
+
+def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
+    """Run the emulator; return the exit status (0 done, 2 bad input, 1 bus failure)."""
+    parser = build_parser(prog)
+    args = parser.parse_args(argv)
+    _configure_logging(args.log_level)
+    try:
+        codec = Codec.load(args.dbc)
+        scenario = _scenario(args, codec)
+        _check_numbers(args, scenario)
+        bus = _open_bus(args)
+    except DadhilError as exc:
+        print(f"{parser.prog}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    status = 0
+    wake_r = wake_w = -1
+    restore = None
+    try:
+        main_thread = threading.current_thread() is threading.main_thread()
+        if main_thread:
+            wake_r, wake_w = os.pipe()
+            os.set_blocking(wake_r, False)
+            os.set_blocking(wake_w, False)
+        emulator = Emulator(
+            scenario,
+            codec,
+            bus,
+            timing=scenario.emulator.timing,
+            duration_s=args.duration,
+            release=args.release,
+            preload_nm=args.preload,
+            spin_s=args.spin_us * 1e-6,
+            wake_fd=wake_r,
+        )
+        if main_thread:
+            restore = install_signal_handlers(emulator)
+            signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
+        if scenario.emulator.timing == "realtime":
+            _set_rt_priority(args.rt_priority)
+        log.info("on %s: %s", bus.channel_info, scenario.description or scenario.name)
+        try:
+            summary = emulator.run()
+        except can.CanError as exc:
+            log.error("bus failure: %s", exc)
+            emulator.stop("bus failure")
+            summary = emulator.summary()
+            status = 1
+        print(format_summary(summary), flush=True)
+        if args.summary_json is not None:
+            try:
+                args.summary_json.write_text(json.dumps(summary, indent=2) + "\n")
+            except OSError as exc:
+                print(
+                    f"{parser.prog}: error: cannot write {args.summary_json}: {exc.strerror}",
+                    file=sys.stderr,
+                )
+                status = EXIT_USAGE
+    finally:
+        if restore is not None:
+            with contextlib.suppress(ValueError):
+                signal.set_wakeup_fd(-1)
+            restore()
+        bus.shutdown()
+        for fd in (wake_r, wake_w):
+            if fd >= 0:
+                os.close(fd)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())

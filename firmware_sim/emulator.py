@@ -1,0 +1,1088 @@
+"""The firmware emulator: ENC, DRV1 and DRV2 nodes and the truth plant, on a CAN bus.
+
+What it is for
+    The emulator is the rig when there is no rig. Any CAN client talks to it
+    through the DBC: it sends ``ENC_POS`` at the loop rate and ``DRV1_STATUS`` /
+    ``DRV2_STATUS`` at their DBC cycle time, and acts on ``DRV1_CMD``,
+    ``DRV2_CMD``, ``CTRL_HEARTBEAT`` and ``ESTOP``, like drive firmware would.
+    It imports the plant (:mod:`firmware_sim.plant`), the codec and the
+    scenario, never the controller.
+
+Structure (functional core, imperative shell)
+    :class:`Rig` is the core: plant state, the two drive state machines
+    (:mod:`firmware_sim.drive`), the encoder node, the fault plan
+    (:mod:`firmware_sim.faults`) and the E2E receiver, stepped in plant time
+    with no clock and no bus: it takes frames (``receive``) and gives frames
+    (``boundary``, ``advance_to``, ``step_period``). :class:`Emulator` is the
+    shell: it owns the bus and the clock and runs one of two timing modes.
+
+Time
+    *Plant time* ``t`` starts at 0 with the first ENC_POS frame; boot, the
+    watchdogs, ``--duration`` and every log line use it. The plant integrates
+    in fixed sub-steps of ``plant.step_s``; an encoder period is a whole number
+    of sub-steps. *Scenario time* ``s`` starts at the release (below); load
+    steps (``[[disturbance]]``) and injected faults (``[[fault]]``) use it, and
+    take effect at the first encoder period at or after their time, as in the
+    offline simulation.
+
+Start fixture (release)
+    The rig has a brake that holds the pendulum in the scenario's initial
+    state (as a real inverted-pendulum rig must while its drives boot and
+    arm). While held the plant is not integrated: the encoder reads the
+    initial angle, the drives report the torque they are asked for (clamped)
+    and no motion. The brake lets go at the *release*:
+
+    * ``release="running"`` (the default): when a valid CTRL_HEARTBEAT says
+      RUNNING. This is the controller's announcement that its run starts
+      (``dadhil.rtloop`` arms the drives, ramps the preload in against the
+      brake, then sends it), so scenario time 0 is its first running cycle;
+    * ``release="armed"``: the first instant a drive is ARMED;
+    * ``release="start"``: at t = 0; the plant runs through the boot, unpowered.
+
+    The held state is the offline simulation's initial state: preloaded with
+    the scenario's bias torque when its drive is dual (``--preload``
+    overrides), which is what a controller that ramped its bias in against
+    the brake has built up. So from the release on a lockstep run can match
+    the offline simulation step for step (with encoder noise only when the
+    release is at t = 0, as the noise stream starts with the first sample).
+
+Realtime mode
+    Encoder deadlines are ``t0 + k * period`` on the monotonic clock (no
+    drift; a send more than a threshold after its deadline counts as late; a
+    period the loop missed entirely is skipped and counted, never sent in a
+    burst). Between deadlines the loop sleeps in ``select()`` on the bus
+    (timer slack lowered to 1 us on Linux) until ``spin_s`` before the next
+    deadline, then polls the bus in a busy loop and sends on time: the hybrid
+    wait trades CPU (``spin_s / period``) for jitter. A received frame is
+    applied at its arrival time to the sub-step: the plant is integrated with
+    the old drive outputs up to the first sub-step at or after the arrival, the
+    frame is handled, the integration goes on with the new outputs (so a
+    scenario's ``loop.command_delay_s`` plays no part: the delay is the real
+    one of the bus and the controller). The arrival time is the frame's
+    bus timestamp when the interface gives a plausible one in the
+    ``time.time()`` clock (unixcan: the sender's send time; socketcan: the
+    kernel's receive time), else the moment the loop read it. Drive timers
+    (boot end, watchdogs) split the integration at their exact sub-step too.
+    Plant time follows the wall clock; how far the sends lag their deadlines
+    is reported.
+
+Lockstep mode (exact, for tests and offline-equal runs)
+    The controller is the clock. Nothing is sent before the first frame from
+    the bus arrives (the controller's first heartbeat, say): a frame sent
+    before the controller listens would be lost and both sides would wait
+    for ever; frames read then are handled at t = 0. The emulator sends the frames due at plant
+    time ``t_k = k * period`` (ENC_POS(k), status frames at their cycle, delayed
+    frames that are due) and then blocks on the bus until it has received one
+    frame with the DRV1_CMD ID and one with the DRV2_CMD ID (a *pair*). Every
+    frame read meanwhile is handled at plant time ``t_k``, in arrival order;
+    reading stops at the frame that completes the pair, so later frames
+    belong to the next period. A pair frame counts as the period's tick
+    whether or not it passes its E2E check (or is dropped by an injected
+    fault): validity is for the drive to judge, and a controller that sends
+    corrupt frames must see its drives' watchdogs expire in plant time. When
+    the pair is complete the plant advances one period with
+    :class:`~firmware_sim.plant.PeriodStepper` (the offline simulation's
+    timing, with ``loop.command_delay_s``), ``k`` grows by one, and the cycle
+    repeats. Drive timers are evaluated at period boundaries (exact when a
+    timer is a whole number of periods, as the defaults are); a drive that
+    leaves ARMED by a timer or an injected fault outputs zero from that
+    boundary on, not after the command delay. Identical input frames give
+    byte-identical output frames, whatever the speed of the machine. A client
+    must answer every ENC_POS with both commands (DISABLE while it waits for
+    the boot); faults that suppress ENC_POS need a client that answers
+    a missing frame after a timeout of its own.
+
+Limits
+    One process plays all three nodes; frames are sent in a fixed order (ENC_POS,
+    DRV1_STATUS, DRV2_STATUS, then delayed ones) without arbitration. The
+    encoder velocity is the difference of positions over a 4 ms window (see
+    :class:`Rig`), with its quantization and lag. In realtime mode a frame
+    read in the last 60 us before a deadline is applied at the deadline's
+    sub-step, and a delayed frame due in the spin window goes out with the
+    deadline's frames (at most ``spin_s`` late). Realtime jitter depends on
+    the host (a virtual machine's vCPU wake-up latency dominates it); the
+    numbers of ``tools/bench_emulator.py`` are for one machine at one time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import gc
+import heapq
+import logging
+import math
+import os
+import queue
+import resource
+import select
+import signal
+import threading
+import time
+from array import array
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import can
+import numpy as np
+
+from dadhil.codec import (
+    Codec,
+    ControllerState,
+    DriveState,
+    EncoderStatus,
+    EstopReason,
+    FrameError,
+    Node,
+)
+from dadhil.config import Scenario
+from dadhil.encoder import TWO_PI, quantize
+from firmware_sim.drive import DriveFirmware, DriveTiming, Transition
+from firmware_sim.faults import EMULATOR_RECEIVES, EMULATOR_SENDS, FaultPlan
+from firmware_sim.plant import (
+    P,
+    PeriodStepper,
+    S,
+    advance,
+    initial_state,
+    plant_params,
+)
+
+__all__ = [
+    "RELEASE_MODES",
+    "VELOCITY_WINDOW_S",
+    "Emulator",
+    "Outgoing",
+    "Rig",
+    "default_preload",
+    "format_summary",
+    "install_signal_handlers",
+    "load_torque",
+]
+
+log = logging.getLogger("firmware_sim")
+
+RELEASE_MODES = ("running", "armed", "start")
+VELOCITY_WINDOW_S = 0.004
+"""Window of the encoder node's velocity estimate (position difference over it)."""
+
+_MAX_TRANSITIONS = 1000  # transitions kept for the summary
+_MAX_LAG_SAMPLES = 1 << 24  # about 4.6 h of lags at 1 kHz
+_FAR = 1 << 62
+
+
+def default_preload(scenario: Scenario) -> float:
+    """Preload of the held initial state: the offline simulation's (``Scenario.preload_nm``)."""
+    return scenario.preload_nm
+
+
+def load_torque(scenario: Scenario, s: float) -> float:
+    """External load torque (load side, N m) at scenario time ``s``."""
+    return scenario.load_torque_nm(s)
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """A frame the emulator puts on the bus."""
+
+    frame_id: int
+    data: bytes
+    name: str
+
+
+class Rig:
+    """The emulated rig in plant time: the functional core of the emulator.
+
+    Two ways to move time, never mixed in one run:
+
+    * realtime: :meth:`advance_to` integrates to a sub-step (splitting at drive
+      timers and delayed frames), :meth:`boundary` at each encoder period;
+    * lockstep: :meth:`step_period` once the pair is complete (it calls
+      :meth:`boundary` itself).
+
+    Received frames go to :meth:`receive` at the current plant time. Frames
+    to send come back as lists of :class:`Outgoing`. Log lines collect in
+    :attr:`log_lines` (the shell drains them), transitions in
+    :attr:`transitions`.
+
+    Encoder node: reading = ``quantize(theta + noise)`` after encoder faults;
+    velocity = difference of the readings over :data:`VELOCITY_WINDOW_S`
+    (rounded to whole periods, at least one) times the count size, i.e. what
+    a real encoder node computes, with its quantization (one count over 4 ms
+    is 0.096 rad/s at 2^14 counts/rev) and about 2 ms of lag; it saturates at
+    the DBC range and then reports ``VELOCITY_SATURATED``.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: Codec,
+        *,
+        lockstep: bool,
+        release: str = "running",
+        preload_nm: float | None = None,
+    ) -> None:
+        if release not in RELEASE_MODES:
+            raise ValueError(f"release must be one of {RELEASE_MODES}, not {release!r}")
+        self.scenario = scenario
+        self.lockstep = lockstep
+        em = scenario.emulator
+        plant, drive = scenario.plant, scenario.drive
+        self.dt = plant.step_s
+        self.period = scenario.period_s
+        self.n_sub = round(self.period / self.dt)
+        self.p = plant_params(plant, drive)
+        self.alpha0 = float(self.p[P.ALPHA])
+        self.gear = float(self.p[P.N])
+        self.preload_nm = default_preload(scenario) if preload_nm is None else preload_nm
+        self.x = initial_state(plant, drive, self.preload_nm)
+        self.j = 0
+        self.release_mode = release
+        self.j_release: int | None = 0 if release == "start" else None
+        self._release_asked = False
+        self.stepper: PeriodStepper | None = None
+        timing = DriveTiming(em.boot_delay_s, em.command_watchdog_s, em.heartbeat_watchdog_s)
+        self.drives = (DriveFirmware("DRV1", timing), DriveFirmware("DRV2", timing))
+        self.receiver = codec.receiver(
+            messages=EMULATOR_RECEIVES, max_counter_jump=em.max_counter_jump
+        )
+        self._rx_ids = {codec.frame_id(name): name for name in EMULATOR_RECEIVES}
+        self._pair_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
+        self._tx = {name: codec.encoder(name, saturate=True) for name in EMULATOR_SENDS}
+        self._tx_ids = {name: codec.frame_id(name) for name in EMULATOR_SENDS}
+        self._crc_byte = {name: codec.message(name).crc_byte for name in codec.messages}
+        self._e2e_timeout = {
+            "DRV1_CMD": em.command_watchdog_s,
+            "DRV2_CMD": em.command_watchdog_s,
+            "CTRL_HEARTBEAT": em.heartbeat_watchdog_s,
+            "ESTOP": em.heartbeat_watchdog_s,
+        }
+        self._last_valid: dict[str, float] = {}
+        self.plan = FaultPlan(scenario.faults, scenario.seed)
+        self.disturbances = scenario.disturbances
+        self.load = 0.0
+        status_cycle = codec.cycle_time_s("DRV1_STATUS") or 0.01
+        self.status_every = max(1, round(status_cycle / self.dt))
+        self._next_status_j = 0
+        self._limits = [0, 0]
+        self.cpr = scenario.encoder.counts_per_rev
+        self._count_rad = TWO_PI / self.cpr
+        self._vel_lo, self._vel_hi = codec.limits("ENC_POS", "Velocity")
+        window = max(1, round(VELOCITY_WINDOW_S / self.period))
+        self._enc_hist: deque[tuple[int, int]] = deque(maxlen=window + 1)
+        self._noise_sd = scenario.encoder.noise_rad
+        # The offline simulation's noise stream: default_rng(seed), one draw per
+        # sample from t = 0 (equal to it when the release is at t = 0).
+        self._noise = np.random.default_rng(scenario.seed)
+        self._frozen: dict[str, int] = {}
+        self._outbox: list[tuple[int, int, str, bytes]] = []
+        self._inbox: list[tuple[int, int, int, bytes]] = []
+        self._seq = 0
+        self.pair = [False, False]
+        self.transitions: list[Transition] = []
+        self.log_lines: list[tuple[int, str]] = []
+        self.sent: dict[str, int] = dict.fromkeys(EMULATOR_SENDS, 0)
+        self.ignored = 0
+        self.rejections_logged: set[tuple[str, str]] = set()
+
+    # ------------------------------------------------------------ clocks
+
+    @property
+    def t(self) -> float:
+        """Plant time, s."""
+        return self.j * self.dt
+
+    @property
+    def released(self) -> bool:
+        return self.j_release is not None
+
+    @property
+    def scenario_time(self) -> float:
+        """Seconds since the release; ``-inf`` before it."""
+        if self.j_release is None:
+            return -math.inf
+        return (self.j - self.j_release) * self.dt
+
+    @property
+    def pair_complete(self) -> bool:
+        return self.pair[0] and self.pair[1]
+
+    # ------------------------------------------------------------ frames in
+
+    def receive(self, frame_id: int, data: bytes | bytearray) -> bool:
+        """Handle one received frame at the current plant time.
+
+        Returns True when the frame has a DRVx_CMD ID (a lockstep tick), valid or not.
+        """
+        name = self._rx_ids.get(frame_id)
+        if name is None:
+            self.ignored += 1
+            return False
+        is_pair = False
+        if frame_id == self._pair_ids[0]:
+            self.pair[0] = is_pair = True
+        elif frame_id == self._pair_ids[1]:
+            self.pair[1] = is_pair = True
+        payload = bytes(data)
+        if self.plan.has_frame_faults(name):
+            fate = self.plan.frame_fate(name, self.scenario_time)
+            if fate.drop:
+                return is_pair
+            if fate.corrupt:
+                payload = self._corrupt(name, payload)
+            steps = round(fate.delay_s / self.dt)
+            if steps > 0:
+                self._seq += 1
+                heapq.heappush(self._inbox, (self.j + steps, self._seq, frame_id, payload))
+                return is_pair
+        self._deliver(name, frame_id, payload)
+        return is_pair
+
+    def _corrupt(self, name: str, data: bytes) -> bytes:
+        index = self._crc_byte[name]
+        if index >= len(data):
+            return data
+        spoiled = bytearray(data)
+        spoiled[index] ^= 0xFF
+        return bytes(spoiled)
+
+    def _deliver(self, name: str, frame_id: int, data: bytes) -> None:
+        t = self.t
+        last = self._last_valid.get(name)
+        if last is not None and t - last > self._e2e_timeout[name]:
+            # E2E timeout: after a silence the next frame is a first frame again.
+            self.receiver.reset(name)
+            del self._last_valid[name]
+        try:
+            _, values = self.receiver.unpack(frame_id, data)
+        except FrameError as exc:
+            self._rejected(name, exc)
+            return
+        self._last_valid[name] = t
+        if name == "DRV1_CMD" or name == "DRV2_CMD":
+            torque, mode = values
+            drive = self.drives[0 if name == "DRV1_CMD" else 1]
+            self._record(drive.command(t, mode, torque))
+        elif name == "CTRL_HEARTBEAT":
+            for drive in self.drives:
+                self._record(drive.heartbeat(t))
+            if values[0] == ControllerState.RUNNING:
+                self._release_asked = True
+        else:  # ESTOP
+            source, reason = values
+            detail = f"from {_enum_name(Node, source)}, reason {_enum_name(EstopReason, reason)}"
+            for drive in self.drives:
+                self._record(drive.estop(t, detail))
+        if not self.lockstep:
+            self._check_release()
+
+    def _rejected(self, name: str, exc: FrameError) -> None:
+        reason = type(exc).__name__
+        key = (name, reason)
+        if key not in self.rejections_logged:
+            self.rejections_logged.add(key)
+            self.log_lines.append(
+                (
+                    logging.WARNING,
+                    f"t={self.t:.4f} s rejected {exc} (further {reason} of {name}: "
+                    "counted in the summary)",
+                )
+            )
+
+    # ------------------------------------------------------------ time
+
+    def advance_to(self, j_target: int) -> list[Outgoing]:
+        """Realtime: integrate to sub-step ``j_target``, stopping at every timer on the way."""
+        out: list[Outgoing] = []
+        self._run_timers(out)
+        while self.j < j_target:
+            nxt = min(j_target, self._next_timer_j())
+            self._integrate(nxt - self.j)
+            self.j = nxt
+            self._run_timers(out)
+        return out
+
+    def step_period(self) -> list[Outgoing]:
+        """Lockstep: the pair is complete; advance one period and return the next frames."""
+        self._check_release()
+        stepper = self.stepper
+        if stepper is not None:
+            stepper.period(self.drives[0].output, self.drives[1].output, self.load)
+            self._limits[0] |= int(self.x[S.LIMIT1])
+            self._limits[1] |= int(self.x[S.LIMIT2])
+        self.j += self.n_sub
+        self.pair[0] = self.pair[1] = False
+        return self.boundary()
+
+    def boundary(self) -> list[Outgoing]:
+        """Frames of the encoder period that starts now; scenario events due now first."""
+        s = self.scenario_time
+        if self.j_release is not None:
+            for line in self.plan.window_changes(s):
+                self.log_lines.append((logging.INFO, f"t={self.t:.4f} s {line}"))
+            self.load = load_torque(self.scenario, s)
+            for index, bit in self.plan.drive_faults_due(s):
+                self._record(self.drives[index - 1].inject(self.t, bit))
+            if self.plan.has_backlash_growth:
+                self.p[P.ALPHA] = self.plan.backlash_half_gap(self.alpha0, s)
+        late: list[Outgoing] = []
+        self._run_timers(late)
+        out = self._sample(s)
+        out.extend(late)
+        return out
+
+    def next_send_j(self) -> int:
+        """Sub-step at which a delayed frame is due (realtime wakes up for it)."""
+        return self._outbox[0][0] if self._outbox else _FAR
+
+    def _next_timer_j(self) -> int:
+        nxt = _FAR
+        for drive in self.drives:
+            deadline = drive.next_deadline()
+            if deadline != math.inf:
+                nxt = min(nxt, math.ceil(deadline / self.dt - 1e-6))
+        if self._inbox:
+            nxt = min(nxt, self._inbox[0][0])
+        if self._outbox:
+            nxt = min(nxt, self._outbox[0][0])
+        return max(nxt, self.j + 1)
+
+    def _integrate(self, n: int) -> None:
+        if n <= 0 or self.j_release is None:
+            return
+        x = self.x
+        advance(x, self.p, self.drives[0].output, self.drives[1].output, self.load, n)
+        self._limits[0] |= int(x[S.LIMIT1])
+        self._limits[1] |= int(x[S.LIMIT2])
+
+    def _run_timers(self, out: list[Outgoing]) -> None:
+        t = self.t
+        for drive in self.drives:
+            if drive.next_deadline() <= t + 1e-9:
+                self._record(drive.tick(t))
+        while self._inbox and self._inbox[0][0] <= self.j:
+            _, _, frame_id, data = heapq.heappop(self._inbox)
+            self._deliver(self._rx_ids[frame_id], frame_id, data)
+        while self._outbox and self._outbox[0][0] <= self.j:
+            _, _, name, data = heapq.heappop(self._outbox)
+            frame = self._emit(name, data)
+            if frame is not None:
+                out.append(frame)
+
+    def _check_release(self) -> None:
+        if self.j_release is not None:
+            return
+        if self.release_mode == "running":
+            if not self._release_asked:
+                return
+        elif not (self.drives[0].armed or self.drives[1].armed):
+            return
+        self.j_release = self.j
+        if self.lockstep:
+            self.stepper = PeriodStepper(
+                self.x, self.p, self.period, self.scenario.loop.command_delay_s
+            )
+        self.load = load_torque(self.scenario, 0.0)
+        self.log_lines.append(
+            (logging.INFO, f"t={self.t:.4f} s released: the plant runs, scenario time 0")
+        )
+
+    def _record(self, transitions: list[Transition]) -> None:
+        for tr in transitions:
+            if len(self.transitions) < _MAX_TRANSITIONS:
+                self.transitions.append(tr)
+            level = logging.WARNING if tr.new is DriveState.FAULT else logging.INFO
+            self.log_lines.append((level, tr.describe()))
+            internal = tr.cause in ("watchdog", "heartbeat", "injected")
+            if internal and tr.old is DriveState.ARMED and self.stepper is not None:
+                # A timer or internal fault cuts the output now, not after the
+                # command delay that models the bus.
+                prev1, prev2 = self.stepper.applied
+                self.stepper.applied = (0.0, prev2) if tr.drive == "DRV1" else (prev1, 0.0)
+
+    # ------------------------------------------------------------ frames out
+
+    def _sample(self, s: float) -> list[Outgoing]:
+        out: list[Outgoing] = []
+        x = self.x
+        theta = float(x[S.THETA])
+        if self._noise_sd > 0:
+            theta += float(self._noise.normal(0.0, self._noise_sd))
+        counts = quantize(self.plan.encoder_reading(theta, s), self.cpr)
+        hist = self._enc_hist
+        hist.append((self.j, counts))
+        j0, c0 = hist[0]
+        velocity = 0.0
+        if j0 != self.j:
+            velocity = (counts - c0) * self._count_rad / ((self.j - j0) * self.dt)
+        status = EncoderStatus.OK
+        if not self._vel_lo <= velocity <= self._vel_hi:
+            status = EncoderStatus.VELOCITY_SATURATED
+        frame = self._transmit("ENC_POS", s, counts, velocity, int(status))
+        if frame is not None:
+            out.append(frame)
+        if self.j >= self._next_status_j:
+            while self._next_status_j <= self.j:
+                self._next_status_j += self.status_every
+            held = self.j_release is None
+            limit = float(self.p[P.LIMIT])
+            for i, name in ((0, "DRV1_STATUS"), (1, "DRV2_STATUS")):
+                drive = self.drives[i]
+                limited = bool(self._limits[i])
+                self._limits[i] = 0
+                if held:  # against the brake: what is asked, within the clamp; no motion
+                    torque = min(max(drive.output, -limit), limit)
+                    limited = torque != drive.output
+                    omega = 0.0
+                else:
+                    torque = float(x[S.TAU1 if i == 0 else S.TAU2])
+                    omega = float(x[S.OMEGA_M1]) if i == 0 else -float(x[S.OMEGA_M2])
+                frame = self._transmit(
+                    name,
+                    s,
+                    int(drive.state),
+                    int(drive.status_fault(limited)),
+                    torque,
+                    self.gear * omega,
+                )
+                if frame is not None:
+                    out.append(frame)
+        return out
+
+    def _transmit(self, name: str, s: float, *values: Any) -> Outgoing | None:
+        encoder = self._tx[name]
+        if self.plan.counter_frozen(name, s):
+            frozen = self._frozen.setdefault(name, (encoder.counter - 1) & 15)
+            encoder.reset(frozen)
+        elif self._frozen:
+            self._frozen.pop(name, None)
+        data = encoder.pack(*values)
+        if self.plan.has_frame_faults(name):
+            fate = self.plan.frame_fate(name, s)
+            if fate.drop:
+                return None
+            if fate.corrupt:
+                data = self._corrupt(name, data)
+            steps = round(fate.delay_s / self.dt)
+            if steps > 0:
+                self._seq += 1
+                heapq.heappush(self._outbox, (self.j + steps, self._seq, name, data))
+                return None
+        return self._emit(name, data)
+
+    def _emit(self, name: str, data: bytes) -> Outgoing | None:
+        if self.plan.silent(self.scenario_time):
+            self.plan.count_silenced(name)
+            return None
+        self.sent[name] += 1
+        return Outgoing(self._tx_ids[name], data, name)
+
+    # ------------------------------------------------------------ reporting
+
+    def summary(self) -> dict[str, Any]:
+        """Counts of the run so far (frames, rejections, trips, faults, transitions)."""
+        stats = self.receiver.stats
+        received = {name: s.accepted for name, s in stats.per_message.items()}
+        rejected = {
+            name: {
+                "dlc": s.dlc,
+                "crc": s.crc,
+                "stale": s.stale,
+                "counter_jump": s.counter_jump,
+            }
+            for name, s in stats.per_message.items()
+        }
+        trips = {d.name: dict(d.trips) for d in self.drives}
+        return {
+            "plant_time_s": self.t,
+            "released_at_s": None if self.j_release is None else self.j_release * self.dt,
+            "sent": dict(self.sent),
+            "received": received,
+            "rejected": rejected,
+            "rejected_by_reason": {
+                "dlc": stats.dlc,
+                "crc": stats.crc,
+                "stale": stats.stale,
+                "counter_jump": stats.counter_jump,
+            },
+            "ignored_frames": self.ignored,
+            "watchdog_trips": {
+                name: {"TIMEOUT": t.get("TIMEOUT", 0), "HEARTBEAT": t.get("HEARTBEAT", 0)}
+                for name, t in trips.items()
+            },
+            "fault_trips": trips,
+            "drives": {
+                d.name: {"state": d.state.name, "faults": int(d.faults)} for d in self.drives
+            },
+            "faults_injected": {k: dict(v) for k, v in self.plan.counts.items()},
+            "transitions": [
+                {
+                    "t": tr.t,
+                    "drive": tr.drive,
+                    "from": tr.old.name,
+                    "to": tr.new.name,
+                    "faults": int(tr.faults),
+                    "cause": tr.cause,
+                    "since_s": tr.since_s,
+                }
+                for tr in self.transitions
+            ],
+            "backlash_half_gap_rad": float(self.p[P.ALPHA]),
+            # Truth-plant counts a controller cannot see: times each mesh entered its gap.
+            "gap_crossings_per_mesh": [int(self.x[S.CROSS1]), int(self.x[S.CROSS2])],
+        }
+
+
+def _enum_name(enum_cls: Any, value: int) -> str:
+    try:
+        return str(enum_cls(value).name)
+    except ValueError:
+        return str(value)
+
+
+# ---------------------------------------------------------------- the shell
+
+
+def _lower_timer_slack() -> None:
+    """Ask Linux for 1 ns timer slack (default 50 us): sleeps end closer to their deadline."""
+    with contextlib.suppress(Exception):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
+
+
+class _FrameSource:
+    """Frames from the bus with microsecond waits, woken early by a signal.
+
+    With ``bus.fileno()`` (unixcan, socketcan, ...) it waits in ``select()`` on
+    the bus and on the signal wake-up pipe; without one, a reader thread feeds
+    a queue (waits then poll the stop flag every 100 ms).
+    """
+
+    def __init__(self, bus: can.BusABC, wake_fd: int) -> None:
+        self._bus = bus
+        self._wake_fd = wake_fd
+        fd = -1
+        with contextlib.suppress(NotImplementedError, AttributeError, OSError, ValueError):
+            fd = int(bus.fileno())
+        self._fd = fd
+        self._fds = [fd] + ([wake_fd] if wake_fd >= 0 else [])
+        self._queue: queue.SimpleQueue[can.Message] | None = None
+        self._pending: can.Message | None = None
+        self._closed = False
+        if fd < 0:
+            self._queue = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._reader, name="can-reader", daemon=True)
+            self._thread.start()
+
+    def _reader(self) -> None:
+        assert self._queue is not None
+        while not self._closed:
+            try:
+                msg = self._bus.recv(0.1)
+            except can.CanError:
+                if self._closed:
+                    return
+                continue
+            if msg is not None:
+                self._queue.put(msg)
+
+    def wait(self, timeout: float | None) -> None:
+        """Return when a frame may be ready, a signal came, or ``timeout`` passed."""
+        if self._queue is None:
+            ready, _, _ = select.select(self._fds, [], [], timeout)
+            if self._wake_fd >= 0 and self._wake_fd in ready:
+                with contextlib.suppress(OSError):
+                    os.read(self._wake_fd, 512)
+            return
+        if self._pending is not None:
+            return
+        with contextlib.suppress(queue.Empty):
+            self._pending = self._queue.get(timeout=0.1 if timeout is None else min(timeout, 0.1))
+
+    def ready(self) -> bool:
+        """Non-blocking: is a frame waiting?"""
+        if self._queue is None:
+            return bool(select.select([self._fd], [], [], 0)[0])
+        return self._pending is not None or not self._queue.empty()
+
+    def poll(self) -> can.Message | None:
+        """The next frame if one is waiting, else None (never blocks)."""
+        if self._queue is None:
+            return self._bus.recv(0)
+        if self._pending is not None:
+            msg, self._pending = self._pending, None
+            return msg
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        self._closed = True
+
+
+def _percentiles_us(values: array[float]) -> dict[str, float | None]:
+    if not len(values):
+        return {"p50_us": None, "p99_us": None, "max_us": None, "mean_us": None}
+    data = np.frombuffer(values, dtype=np.float64) * 1e6
+    return {
+        "p50_us": float(np.percentile(data, 50)),
+        "p99_us": float(np.percentile(data, 99)),
+        "max_us": float(data.max()),
+        "mean_us": float(data.mean()),
+    }
+
+
+class Emulator:
+    """The imperative shell: one bus, one clock, one :class:`Rig`.
+
+    Args:
+        scenario: the experiment (plant, drives, encoder, loop, emulator, faults).
+        codec: the checked CAN database.
+        bus: an open python-can bus (the caller shuts it down).
+        timing: ``"realtime"`` or ``"lockstep"``.
+        duration_s: stop after this much plant time (None: until :meth:`stop`).
+        release: start fixture, see the module docstring.
+        preload_nm: preload of the held initial state (None: the scenario's).
+        spin_s: realtime hybrid wait: busy-poll this long before each deadline.
+        send_timeout_s: how long a send may block on a full receiver
+            (None: realtime 0, a CAN sender never waits for a slow reader;
+            lockstep 5 s, a lockstep run must not lose frames).
+        wake_fd: read end of the signal wake-up pipe (-1: none).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        codec: Codec,
+        bus: can.BusABC,
+        *,
+        timing: str = "realtime",
+        duration_s: float | None = None,
+        release: str = "running",
+        preload_nm: float | None = None,
+        spin_s: float = 150e-6,
+        send_timeout_s: float | None = None,
+        wake_fd: int = -1,
+    ) -> None:
+        if timing not in ("realtime", "lockstep"):
+            raise ValueError(f"timing must be realtime or lockstep, not {timing!r}")
+        self.timing = timing
+        self.rig = Rig(
+            scenario, codec, lockstep=timing == "lockstep", release=release, preload_nm=preload_nm
+        )
+        self.bus = bus
+        self.scenario = scenario
+        self.duration_j = _FAR if duration_s is None else round(duration_s / self.rig.dt)
+        self.spin_s = max(0.0, spin_s)
+        if send_timeout_s is None:
+            send_timeout_s = 0.0 if timing == "realtime" else 5.0
+        self.send_timeout_s = send_timeout_s
+        self.source = _FrameSource(bus, wake_fd)
+        self._stop = False
+        self.send_errors: dict[str, int] = {}
+        self._send_error_logged: set[str] = set()
+        self.lags: array[float] = array("d")
+        self.late_sends = 0
+        self.skipped_periods = 0
+        self.late_threshold_s = max(50e-6, 0.1 * self.rig.period)
+        self.epoch_t0: float | None = None
+        self.wall_s = 0.0
+        self.cpu_s = 0.0
+        self.stop_reason = ""
+
+    def stop(self, reason: str = "stopped") -> None:
+        """Ask the loop to finish at the next opportunity (safe from a signal handler)."""
+        self.stop_reason = self.stop_reason or reason
+        self._stop = True
+
+    # ------------------------------------------------------------ I/O helpers
+
+    def _send(self, frames: list[Outgoing]) -> None:
+        if frames:
+            self._send_messages(self._messages(frames))
+
+    @staticmethod
+    def _messages(frames: list[Outgoing]) -> list[tuple[Outgoing, can.Message]]:
+        return [
+            (f, can.Message(arbitration_id=f.frame_id, data=f.data, is_extended_id=False))
+            for f in frames
+        ]
+
+    def _send_messages(self, messages: list[tuple[Outgoing, can.Message]]) -> None:
+        bus = self.bus
+        timeout = self.send_timeout_s
+        for frame, msg in messages:
+            try:
+                bus.send(msg, timeout=timeout)
+            except can.CanError as exc:
+                self.send_errors[frame.name] = self.send_errors.get(frame.name, 0) + 1
+                if frame.name not in self._send_error_logged:
+                    self._send_error_logged.add(frame.name)
+                    log.warning(
+                        "t=%.4f s send of %s failed: %s (further failures counted)",
+                        self.rig.t,
+                        frame.name,
+                        exc,
+                    )
+
+    def _flush_log(self) -> None:
+        lines = self.rig.log_lines
+        if lines:
+            for level, text in lines:
+                log.log(level, "%s", text)
+            lines.clear()
+
+    @staticmethod
+    def _usable(msg: can.Message) -> bool:
+        return not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+
+    # ------------------------------------------------------------ runs
+
+    def run(self) -> dict[str, Any]:
+        """Run until the duration is reached or :meth:`stop` is called; return the summary."""
+        warm = self.rig.x.copy()
+        advance(warm, self.rig.p, 0.0, 0.0, 0.0, 1)  # compile or load numba's cache now
+        self._flush_log()
+        cpu0 = _cpu_seconds()
+        wall0 = time.monotonic()
+        log.info(
+            "%s run: scenario %s, period %.6f s, %d plant sub-steps per period, release %s",
+            self.timing,
+            self.scenario.name,
+            self.rig.period,
+            self.rig.n_sub,
+            {"running": "on the RUNNING heartbeat", "armed": "when armed", "start": "at start"}[
+                self.rig.release_mode
+            ],
+        )
+        for line in self.rig.plan.describe():
+            log.info("fault injection: %s", line)
+        try:
+            if self.timing == "lockstep":
+                self._run_lockstep()
+            else:
+                self._run_realtime()
+        finally:
+            self.wall_s = time.monotonic() - wall0
+            self.cpu_s = _cpu_seconds() - cpu0
+            self.source.close()
+            self._flush_log()
+        return self.summary()
+
+    def _run_lockstep(self) -> None:
+        rig, source = self.rig, self.source
+        usable = self._usable
+        while not self._stop:  # the controller is on the bus once it has sent a frame
+            msg = source.poll()
+            if msg is None:
+                source.wait(None)
+                continue
+            if usable(msg):
+                rig.receive(msg.arbitration_id, msg.data)
+                break
+        if self._stop:
+            return
+        self._send(rig.boundary())
+        self._flush_log()
+        while not self._stop:
+            if rig.j >= self.duration_j:
+                self.stop("duration reached")
+                break
+            while not rig.pair_complete and not self._stop:
+                msg = source.poll()
+                if msg is None:
+                    source.wait(None)
+                    continue
+                if usable(msg):
+                    rig.receive(msg.arbitration_id, msg.data)
+            if self._stop:
+                break
+            self._send(rig.step_period())
+            self._flush_log()
+
+    def _run_realtime(self) -> None:
+        rig, source = self.rig, self.source
+        dt, period, n_sub = rig.dt, rig.period, rig.n_sub
+        spin = self.spin_s
+        # The last integration, the sample and the packing (about 20 us) happen
+        # this long before the deadline; a frame arriving later is applied at
+        # the boundary sub-step, less than one sub-step after its arrival.
+        finish = min(60e-6, spin)
+        lags = self.lags
+        monotonic = time.monotonic
+        _lower_timer_slack()
+        gc.collect()
+        gc.freeze()
+        t0 = monotonic() + 0.002
+        self.epoch_t0 = time.time() - monotonic() + t0
+        k = 0
+        last_skip_log = -math.inf
+        frames = rig.boundary()
+        while monotonic() < t0:
+            pass
+        self._send(frames)
+        self._flush_log()
+
+        def drain(limit_j: int) -> None:
+            while True:
+                msg = source.poll()
+                if msg is None:
+                    return
+                now = monotonic()
+                arrival = now
+                stamp = msg.timestamp
+                if stamp:
+                    on_wire = stamp - (time.time() - now)
+                    if now - 0.05 <= on_wire <= now + 1e-3:
+                        arrival = on_wire
+                # It acts from the first sub-step boundary at or after its arrival.
+                j_arrival = min(max(math.ceil((arrival - t0) / dt - 1e-6), rig.j), limit_j)
+                self._send(rig.advance_to(j_arrival))
+                if self._usable(msg):
+                    rig.receive(msg.arbitration_id, msg.data)
+
+        while not self._stop:
+            if rig.j >= self.duration_j:
+                self.stop("duration reached")
+                break
+            k += 1
+            deadline = t0 + k * period
+            boundary_j = k * n_sub
+            wake = deadline - spin
+            # Sleep phase: frames are handled as they come; delayed frames go out on time.
+            while not self._stop:
+                now = monotonic()
+                send_j = rig.next_send_j()
+                until = min(wake, t0 + send_j * dt) if send_j < boundary_j else wake
+                if now >= until:
+                    if send_j < boundary_j and now >= t0 + send_j * dt:
+                        self._send(rig.advance_to(send_j))
+                        continue
+                    break
+                source.wait(until - now)
+                drain(boundary_j)
+                self._flush_log()
+            # Spin phase: poll, then integrate to the boundary and send on time.
+            while monotonic() < deadline - finish:
+                if source.ready():
+                    drain(boundary_j)
+            self._send(rig.advance_to(boundary_j))
+            messages = self._messages(rig.boundary())
+            while (now := monotonic()) < deadline:
+                pass
+            self._send_messages(messages)
+            lag = now - deadline
+            if len(lags) < _MAX_LAG_SAMPLES:
+                lags.append(lag)
+            if lag > self.late_threshold_s:
+                self.late_sends += 1
+            behind = int((monotonic() - t0) / period) - k
+            if behind >= 1:
+                # The next deadline has passed already: skip it rather than send a burst.
+                self.skipped_periods += behind
+                k += behind
+                self._send(rig.advance_to(k * n_sub))
+                if now - last_skip_log > 1.0:
+                    last_skip_log = now
+                    log.warning(
+                        "t=%.4f s %.2f ms late: skipped %d period(s) (%d so far)",
+                        rig.t,
+                        lag * 1e3,
+                        behind,
+                        self.skipped_periods,
+                    )
+            self._flush_log()
+        gc.unfreeze()
+
+    # ------------------------------------------------------------ summary
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "scenario": self.scenario.name,
+            "timing": self.timing,
+            "seed": self.scenario.seed,
+            "stop_reason": self.stop_reason or "stopped",
+            "period_s": self.rig.period,
+            "plant_step_s": self.rig.dt,
+        }
+        out.update(self.rig.summary())
+        out["send_errors"] = dict(self.send_errors)
+        out["wall_s"] = self.wall_s
+        out["cpu_s"] = self.cpu_s
+        out["cpu_fraction"] = self.cpu_s / self.wall_s if self.wall_s > 0 else None
+        if self.timing == "realtime":
+            out["realtime"] = {
+                "epoch_t0": self.epoch_t0,
+                "lag": _percentiles_us(self.lags),
+                "late_sends": self.late_sends,
+                "late_threshold_us": self.late_threshold_s * 1e6,
+                "skipped_periods": self.skipped_periods,
+                "spin_us": self.spin_s * 1e6,
+            }
+        return out
+
+
+def _cpu_seconds() -> float:
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The final summary as a few human lines."""
+    lines = [
+        f"firmware_sim summary: {summary['timing']} run of {summary['scenario']}, "
+        f"plant time {summary['plant_time_s']:.3f} s, wall {summary['wall_s']:.3f} s, "
+        f"stopped: {summary['stop_reason']}"
+    ]
+    sent = ", ".join(f"{k} {v}" for k, v in summary["sent"].items())
+    lines.append(f"  sent: {sent}")
+    received = ", ".join(f"{k} {v}" for k, v in summary["received"].items())
+    lines.append(f"  received (valid): {received}")
+    reasons = summary["rejected_by_reason"]
+    rejected = ", ".join(f"{k} {v}" for k, v in reasons.items())
+    lines.append(f"  rejected: {rejected}; ignored frames {summary['ignored_frames']}")
+    trips = "; ".join(
+        f"{name} " + ", ".join(f"{k} {v}" for k, v in t.items())
+        for name, t in summary["watchdog_trips"].items()
+    )
+    lines.append(f"  watchdog trips: {trips}")
+    if summary["faults_injected"]:
+        done = "; ".join(
+            f"{kind} " + ", ".join(f"{k} {v}" for k, v in per.items())
+            for kind, per in summary["faults_injected"].items()
+        )
+        lines.append(f"  faults injected: {done}")
+    if summary["send_errors"]:
+        lines.append(f"  send errors: {summary['send_errors']}")
+    rt = summary.get("realtime")
+    if rt:
+        lag = rt["lag"]
+        if lag["p50_us"] is not None:
+            lines.append(
+                f"  lag behind deadlines: p50 {lag['p50_us']:.0f} us, p99 {lag['p99_us']:.0f} us, "
+                f"max {lag['max_us']:.0f} us; late sends {rt['late_sends']} "
+                f"(> {rt['late_threshold_us']:.0f} us), skipped periods {rt['skipped_periods']}"
+            )
+    if summary.get("cpu_fraction") is not None:
+        lines.append(f"  cpu: {summary['cpu_s']:.3f} s ({100 * summary['cpu_fraction']:.1f} %)")
+    return "\n".join(lines)
+
+
+def install_signal_handlers(emulator: Emulator) -> Callable[[], None]:
+    """SIGINT / SIGTERM stop the emulator cleanly; returns a function that restores them."""
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def handler(signum: int, frame: Any) -> None:
+        emulator.stop(signal.Signals(signum).name)
+
+    for sig in previous:
+        signal.signal(sig, handler)
+
+    def restore() -> None:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+    return restore

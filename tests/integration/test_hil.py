@@ -1,0 +1,242 @@
+"""The controller loop against the real emulator process, as the HIL demo runs it."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from dadhil.codec import Codec, DriveFault, DriveState
+from dadhil.config import load_scenario
+from dadhil.encoder import quantize
+from dadhil.hil import HilOptions, run_hil
+from dadhil.sim import simulate
+
+pytestmark = pytest.mark.integration
+
+PY = sys.executable
+
+
+def test_lockstep_hil_matches_offline_simulation():
+    res = run_hil(HilOptions(scenario="paper", timing="lockstep"))
+    assert res.cause is None, res.cause
+    lg = res.loop.log
+    n = lg.n
+    sc = load_scenario("paper")
+    sim = simulate(sc)
+    assert n == len(sim.t)
+    assert np.array_equal(lg.k[:n], np.arange(n))
+    expected = np.array([quantize(th, sc.encoder.counts_per_rev) for th in sim.theta])
+    diff = np.abs(lg.counts[:n] - expected)
+    # The same plant, controller and timing: equal within the encoder's quantization.
+    assert diff.max() <= 1, f"worst {diff.max()} counts at k={int(diff.argmax())}"
+    assert res.summary["rmse_rad"] == pytest.approx(sim.metrics["rmse_rad"], rel=0.02)
+    assert res.summary["recovery_time_s"] is not None
+
+
+def _start_emulator(env: dict[str, str], channel: str, *extra: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [PY, "-m", "firmware_sim", "-i", "unixcan", "-c", channel, "--scenario", "paper",
+         "--release", "running", "--log-level", "WARNING", *extra],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+
+
+def _start_controller(
+    env: dict[str, str], channel: str, out: Path, *extra: str
+) -> subprocess.Popen[str]:
+    return subprocess.Popen(
+        [PY, "-m", "dadhil", "run", "-i", "unixcan", "-c", channel, "--scenario", "paper",
+         "--duration", "30", "--quiet", "--json", str(out), *extra],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+@pytest.fixture
+def bus_env(tmp_path):
+    base = tmp_path / "bus"
+    base.mkdir(mode=0o700)
+    return {**os.environ, "DADHIL_UNIXCAN_DIR": str(base)}, base
+
+
+def _wait_running(bus: can.BusABC, codec: Codec, timeout: float = 15.0) -> None:
+    """Until both drives report ARMED and the controller's heartbeat says RUNNING."""
+    rx = codec.receiver(None)
+    armed = [False, False]
+    running = False
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        msg = bus.recv(0.1)
+        if msg is None:
+            continue
+        try:
+            name, value = rx.decode(msg.arbitration_id, msg.data)
+        except Exception:
+            continue
+        if name in ("DRV1_STATUS", "DRV2_STATUS"):
+            armed[name == "DRV2_STATUS"] = value.state is DriveState.ARMED
+        elif name == "CTRL_HEARTBEAT":
+            running = value.state.name == "RUNNING"
+        if all(armed) and running:
+            return
+    raise AssertionError(f"never RUNNING with both drives ARMED (armed={armed})")
+
+
+def _kill_emulator_once(env, base, channel: str, out: Path) -> tuple[float, int, str, dict]:
+    codec = Codec.load()
+    listener = can.Bus(interface="unixcan", channel=channel, base_dir=str(base))
+    emu = _start_emulator(env, channel)
+    ctrl = _start_controller(env, channel, out)
+    try:
+        # A host stall may stop it before RUNNING: kill anyway, the loop below retries.
+        with contextlib.suppress(AssertionError):
+            _wait_running(listener, codec)
+        _drain(listener, 0.3)  # a unixcan peer that stops reading slows every sender
+        listener.shutdown()
+        emu.kill()
+        killed = time.time()
+        emu.wait()
+        _, err = ctrl.communicate(timeout=20)
+    finally:
+        for p in (emu, ctrl):
+            if p.poll() is None:
+                p.kill()
+    return killed, ctrl.returncode, err, json.loads(out.read_text())
+
+
+def _drain(bus: can.BusABC, seconds: float) -> None:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        bus.recv(0.01)
+
+
+def test_emulator_killed_puts_controller_in_safe(bus_env, tmp_path):
+    env, base = bus_env
+    period = 1e-3
+    reactions = []
+    for attempt in range(4):
+        killed, code, err, summary = _kill_emulator_once(
+            env, base, f"k1{attempt}", tmp_path / f"run{attempt}.json"
+        )
+        assert code == 1
+        assert "encoder timeout" in err.strip().splitlines()[-1]
+        assert summary["cycles"] > 0  # what it recorded before the fault is kept
+        # This shared VM stalls processes for milliseconds at times (README): a stall
+        # before the kill trips the same timeout early, one after it delays the
+        # reaction. Neither is the event under test, so up to four tries.
+        if summary["safe_entered_wall"] < killed:
+            continue
+        reaction = summary["safe_entered_wall"] - killed
+        assert reaction < 0.05  # never far off, even on a bad try
+        reactions.append(reaction)
+        if reaction <= 3 * period + 0.005:
+            break
+    assert reactions, "the controller went SAFE before every kill (host stalls)"
+    assert min(reactions) <= 3 * period + 0.005, reactions
+
+
+def test_controller_killed_drives_disarm_by_watchdog(bus_env, tmp_path):
+    env, base = bus_env
+    codec = Codec.load()
+    listener = can.Bus(interface="unixcan", channel="k2", base_dir=str(base))
+    emu = _start_emulator(env, "k2")
+    # Tolerant of host stalls: this test is about the drives' watchdog, not the encoder's.
+    ctrl = _start_controller(env, "k2", tmp_path / "run.json", "--encoder-timeout-ms", "50")
+    try:
+        _wait_running(listener, codec)
+        ctrl.kill()
+        killed = time.monotonic()
+        ctrl.wait()
+        rx = codec.receiver(None)
+        faults: dict[int, float] = {}
+        while time.monotonic() - killed < 2.0 and len(faults) < 2:
+            msg = listener.recv(0.1)
+            if msg is None:
+                continue
+            try:
+                name, value = rx.decode(msg.arbitration_id, msg.data)
+            except Exception:
+                continue
+            if name in ("DRV1_STATUS", "DRV2_STATUS") and value.state is DriveState.FAULT:
+                assert value.fault & DriveFault.TIMEOUT
+                faults.setdefault(1 if name == "DRV1_STATUS" else 2, time.monotonic() - killed)
+    finally:
+        listener.shutdown()
+        for p in (emu, ctrl):
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                p.wait(timeout=10)
+    assert set(faults) == {1, 2}, "both drives must disarm by their command watchdog"
+    # 50 ms watchdog, then at most one 10 ms status period before it shows (plus scheduling).
+    assert max(faults.values()) < 0.05 + 0.01 + 0.1
+
+
+def _leftovers(marker: str) -> list[str]:
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if marker in cmdline and "firmware_sim" in cmdline:
+            found.append(cmdline)
+    return found
+
+
+def _hil(tmp_path: Path, *args: str) -> subprocess.Popen[str]:
+    tmp = tmp_path / "tmp"
+    tmp.mkdir(exist_ok=True)
+    env = {**os.environ, "TMPDIR": str(tmp)}
+    # 50 ms: this shared VM stalls processes for milliseconds at times (README); these
+    # tests are about clean-up and drive faults, not the 3-period encoder timeout.
+    return subprocess.Popen(
+        [PY, "-m", "dadhil", "hil", "--quiet", "--encoder-timeout-ms", "50", *args],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def test_hil_leaves_no_process_or_socket(tmp_path):
+    p = _hil(tmp_path, "--duration", "1", "--json", str(tmp_path / "h.json"))
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 0, err
+    data = json.loads((tmp_path / "h.json").read_text())
+    for key in ("rmse_rad", "rmse_steady_rad", "settling_time_s", "recovery_time_s",
+                "latency_p50_us", "latency_p99_us", "missed_cycles", "cycles"):  # fmt: skip
+        assert key in data
+    assert data["cycles"] == 1000
+    assert list((tmp_path / "tmp").iterdir()) == []
+    assert _leftovers(str(tmp_path)) == []
+
+
+@pytest.mark.parametrize("after_s", [0.2, 1.2])
+def test_hil_ctrl_c_at_any_moment_cleans_up(tmp_path, after_s):
+    p = _hil(tmp_path, "--duration", "20")
+    time.sleep(after_s)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=30)
+    assert p.returncode in (1, 130, -signal.SIGINT)  # SAFE, or interrupted while starting
+    assert p.returncode == -signal.SIGINT or "SIGINT" in err or "interrupted" in err
+    assert list((tmp_path / "tmp").iterdir()) == []
+    time.sleep(0.2)
+    assert _leftovers(str(tmp_path)) == []
+
+
+def test_drive_fault_mid_run_ends_in_safe_naming_it(tmp_path):
+    p = _hil(
+        tmp_path, "--duration", "5", "--fault", "drive_fault:drive=1,start_s=1.0,fault=OVERTEMP"
+    )
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 1
+    last = err.strip().splitlines()[-1]
+    assert "DRV1 FAULT (OVERTEMP)" in last

@@ -1,0 +1,104 @@
+"""Benchmark: the HIL loop in real time, controller and emulator as two processes.
+
+Three runs of `dadhil hil` on a private unixcan bus, realtime timing:
+
+1. 1 kHz for --long-s seconds (default 60): latency p50/p99 (encoder frame
+   received -> both commands handed to the bus), missed cycles, jitter.
+2. The `paper` scenario (10 s) at 1 kHz: tracking metrics beside the offline
+   simulation of the same scenario, and their ratio.
+3. 2 kHz for 10 s (the bus limit at 1 Mbit/s is near 3 kHz).
+
+Prints a table; --json writes every figure.
+
+    python tools/bench_hil.py --json out/bench_hil.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from typing import Any
+
+from dadhil.config import load_scenario
+from dadhil.hil import HilOptions, run_hil
+from dadhil.sim import simulate
+
+TIMING_KEYS = (
+    "cycles",
+    "latency_p50_us",
+    "latency_p99_us",
+    "latency_max_us",
+    "missed_cycles",
+    "missed_fraction",
+    "enc_jitter_p99_us",
+    "cmd_jitter_p99_us",
+    "lost_encoder_frames",
+)
+TRACK_KEYS = ("rmse_rad", "rmse_steady_rad", "settling_time_s", "recovery_time_s")
+
+
+def hil(scenario: str, duration: float | None, rate: float | None) -> dict[str, Any]:
+    res = run_hil(HilOptions(scenario=scenario, duration_s=duration, rate_hz=rate))
+    out = {k: res.summary.get(k) for k in (*TIMING_KEYS, *TRACK_KEYS, "cause")}
+    emu = res.summary.get("emulator") or {}
+    out["emulator"] = {k: v for k, v in emu.items() if not isinstance(v, dict | list)}
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default="paper")
+    ap.add_argument("--long-s", type=float, default=60.0, help="length of the 1 kHz timing run")
+    ap.add_argument("--json", metavar="OUT.json")
+    args = ap.parse_args()
+
+    result: dict[str, Any] = {}
+    print(f"1) {args.long_s:g} s at 1 kHz ...", flush=True)
+    result["long_1khz"] = hil(args.scenario, args.long_s, 1000.0)
+    print("2) tracking at the scenario's rate, beside the offline simulation ...", flush=True)
+    run = hil(args.scenario, None, None)
+    sim = simulate(load_scenario(args.scenario)).metrics
+    ratio = {
+        k: (run[k] / sim[k]) if run.get(k) is not None and sim.get(k) else None
+        for k in ("rmse_rad", "rmse_steady_rad")
+    }
+    result["tracking"] = {"hil": run, "sim": {k: sim[k] for k in TRACK_KEYS}, "ratio": ratio}
+    print("3) 10 s at 2 kHz ...", flush=True)
+    result["fast_2khz"] = hil(args.scenario, 10.0, 2000.0)
+
+    print()
+    print(f"{'run':24s} {'cycles':>7s} {'lat p50':>8s} {'lat p99':>8s} {'missed':>8s} {'cause'}")
+    for key in ("long_1khz", "fast_2khz"):
+        r = result[key]
+        print(
+            f"{key:24s} {r['cycles']:7d} {r['latency_p50_us']:7.0f}u {r['latency_p99_us']:7.0f}u "
+            f"{100 * r['missed_fraction']:7.3f}% {r['cause'] or ''}"
+        )
+    t = result["tracking"]
+    print()
+    print(f"{'tracking':24s} {'hil':>10s} {'sim':>10s} {'hil/sim':>8s}")
+    for k in TRACK_KEYS:
+        h, s = t["hil"].get(k), t["sim"].get(k)
+        rt = t["ratio"].get(k)
+        hs = "never" if h is None else f"{h:.6f}"
+        ss = "never" if s is None else f"{s:.6f}"
+        print(f"{k:24s} {hs:>10s} {ss:>10s} {'' if rt is None else f'{rt:8.3f}'}")
+    # Flatten the headline figures for scripts.
+    result["latency_p50_us"] = result["long_1khz"]["latency_p50_us"]
+    result["latency_p99_us"] = result["long_1khz"]["latency_p99_us"]
+    result["missed_fraction"] = result["long_1khz"]["missed_fraction"]
+    result["rmse_rad"] = t["hil"]["rmse_rad"]
+    result["rmse_steady_rad"] = t["hil"]["rmse_steady_rad"]
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(result, fh, indent=2)
+    failed = [k for k in ("long_1khz", "tracking", "fast_2khz") if (result[k].get("cause")
+              if k != "tracking" else t["hil"].get("cause"))]  # fmt: skip
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
