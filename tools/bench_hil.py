@@ -3,7 +3,9 @@
 Three runs of `dadhil hil` on a private unixcan bus, realtime timing:
 
 1. 1 kHz for --long-s seconds (default 60): latency p50/p99 (encoder frame
-   received -> both commands handed to the bus), missed cycles, jitter.
+   received -> both commands handed to the bus), missed cycles, jitter; once
+   with the default unixcan receive (spin 100 us, then sleep) and once with the
+   controller spinning through the whole period (a core busy), side by side.
 2. The `paper` scenario (10 s) at 1 kHz: tracking metrics beside the offline
    simulation of the same scenario, and their ratio.
 3. 2 kHz for 10 s (the bus limit at 1 Mbit/s is near 3 kHz).
@@ -35,12 +37,29 @@ TIMING_KEYS = (
     "enc_jitter_p99_us",
     "cmd_jitter_p99_us",
     "lost_encoder_frames",
+    "enc_interval_max_us",
+    "enc_gaps_over_3_periods",
+    "latency_from_bus_p50_us",
+    "latency_from_bus_p99_us",
 )
 TRACK_KEYS = ("rmse_rad", "rmse_steady_rad", "settling_time_s", "recovery_time_s")
 
 
-def hil(scenario: str, duration: float | None, rate: float | None) -> dict[str, Any]:
-    res = run_hil(HilOptions(scenario=scenario, duration_s=duration, rate_hz=rate))
+def hil(
+    scenario: str,
+    duration: float | None,
+    rate: float | None,
+    timeout_ms: float | None,
+    busy_poll_us: float | None = None,
+) -> dict[str, Any]:
+    opts = HilOptions(
+        scenario=scenario,
+        duration_s=duration,
+        rate_hz=rate,
+        encoder_timeout_ms=timeout_ms,
+        busy_poll_us=busy_poll_us,
+    )
+    res = run_hil(opts)
     out = {k: res.summary.get(k) for k in (*TIMING_KEYS, *TRACK_KEYS, "cause")}
     emu = res.summary.get("emulator") or {}
     out["emulator"] = {k: v for k, v in emu.items() if not isinstance(v, dict | list)}
@@ -51,14 +70,24 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--long-s", type=float, default=60.0, help="length of the 1 kHz timing run")
+    ap.add_argument(
+        "--encoder-timeout-ms",
+        type=float,
+        default=25.0,
+        help="SAFE threshold; 25 ms so host stalls are counted (enc_gaps_over_3_periods), "
+        "not fatal; 0: the rig default of 3 periods",
+    )
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args()
+    tmo = args.encoder_timeout_ms or None
 
     result: dict[str, Any] = {}
     print(f"1) {args.long_s:g} s at 1 kHz ...", flush=True)
-    result["long_1khz"] = hil(args.scenario, args.long_s, 1000.0)
+    result["long_1khz"] = hil(args.scenario, args.long_s, 1000.0, tmo)
+    print(f"1b) {args.long_s:g} s at 1 kHz, controller spinning in recv (busy_poll_us 990) ...")
+    result["long_1khz_spin"] = hil(args.scenario, args.long_s, 1000.0, tmo, 990.0)
     print("2) tracking at the scenario's rate, beside the offline simulation ...", flush=True)
-    run = hil(args.scenario, None, None)
+    run = hil(args.scenario, None, None, tmo)
     sim = simulate(load_scenario(args.scenario)).metrics
     ratio = {
         k: (run[k] / sim[k]) if run.get(k) is not None and sim.get(k) else None
@@ -66,15 +95,19 @@ def main() -> int:
     }
     result["tracking"] = {"hil": run, "sim": {k: sim[k] for k in TRACK_KEYS}, "ratio": ratio}
     print("3) 10 s at 2 kHz ...", flush=True)
-    result["fast_2khz"] = hil(args.scenario, 10.0, 2000.0)
+    result["fast_2khz"] = hil(args.scenario, 10.0, 2000.0, tmo)
 
     print()
-    print(f"{'run':24s} {'cycles':>7s} {'lat p50':>8s} {'lat p99':>8s} {'missed':>8s} {'cause'}")
-    for key in ("long_1khz", "fast_2khz"):
+    print(
+        f"{'run':15s} {'cycles':>7s} {'lat p50':>8s} {'lat p99':>8s} {'missed':>8s} "
+        f"{'gaps>3T':>8s} {'max gap':>8s} {'cause'}"
+    )
+    for key in ("long_1khz", "long_1khz_spin", "fast_2khz"):
         r = result[key]
         print(
-            f"{key:24s} {r['cycles']:7d} {r['latency_p50_us']:7.0f}u {r['latency_p99_us']:7.0f}u "
-            f"{100 * r['missed_fraction']:7.3f}% {r['cause'] or ''}"
+            f"{key:15s} {r['cycles']:7d} {r['latency_p50_us']:7.0f}u {r['latency_p99_us']:7.0f}u "
+            f"{100 * r['missed_fraction']:7.3f}% {r['enc_gaps_over_3_periods']:8d} "
+            f"{r['enc_interval_max_us'] / 1e3:6.1f}ms {r['cause'] or ''}"
         )
     t = result["tracking"]
     print()
@@ -95,8 +128,8 @@ def main() -> int:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(result, fh, indent=2)
-    failed = [k for k in ("long_1khz", "tracking", "fast_2khz") if (result[k].get("cause")
-              if k != "tracking" else t["hil"].get("cause"))]  # fmt: skip
+    causes = [result[k].get("cause") for k in ("long_1khz", "long_1khz_spin", "fast_2khz")]
+    failed = [c for c in (*causes, t["hil"].get("cause")) if c]
     return 1 if failed else 0
 
 

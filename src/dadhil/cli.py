@@ -205,7 +205,10 @@ def cmd_run(args: argparse.Namespace) -> int:
             args.encoder_timeout_ms, scenario.period_s, args.timing
         ),
     )
-    bus = open_bus(args.interface, args.channel, args.bitrate)
+    extra = {} if args.busy_poll_us is None else {"busy_poll_us": args.busy_poll_us}
+    if extra and args.interface != "unixcan":
+        raise DadhilError("--busy-poll-us applies to -i unixcan only")
+    bus = open_bus(args.interface, args.channel, args.bitrate, **extra)
     try:
         summary = run_controller(bus, scenario, options, dashboard=not args.quiet).result
     finally:
@@ -245,6 +248,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         cpu=args.cpu,
         emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
         encoder_timeout_ms=args.encoder_timeout_ms,
+        busy_poll_us=args.busy_poll_us,
     )
     summary = run_hil(opts).summary
     return _finish(args, f"dadhil hil: {summary['scenario']} ({args.timing})", summary)
@@ -306,6 +310,12 @@ def build_parser() -> argparse.ArgumentParser:
             "--encoder-timeout-ms",
             type=float,
             help="SAFE after this long without a valid ENC_POS (default: 3 periods)",
+        )
+        p.add_argument(
+            "--busy-poll-us",
+            type=float,
+            help="unixcan: spin this long in recv before sleeping (default 100; about the "
+            "period: a core busy, the lowest latency)",
         )
         p.add_argument("--rt", action="store_true", help="SCHED_FIFO and CPU affinity")
         p.add_argument("--cpu", type=int, help="with --rt: the CPU to pin to")

@@ -63,6 +63,7 @@ class HilOptions:
     cpu: int | None = None
     emulator_args: tuple[str, ...] = ()
     encoder_timeout_ms: float | None = None
+    busy_poll_us: float | None = None  # unixcan: spin this long in recv before sleeping
 
 
 def scenario_override(base: str, rate_hz: float | None, timing: str) -> str:
@@ -166,6 +167,8 @@ def run_hil(opts: HilOptions) -> HilResult:
                 cleanup.append(base)
             env["DADHIL_UNIXCAN_DIR"] = str(base)
             bus_kwargs["base_dir"] = str(base)
+            if opts.busy_poll_us is not None:
+                bus_kwargs["busy_poll_us"] = opts.busy_poll_us
         else:
             interface = opts.interface
             channel = opts.channel or ""
