@@ -517,7 +517,7 @@ class ControlLoop:
                     "drives did not confirm the disarm within %.0f ms: ESTOP",
                     self.options.safe_window_s * 1e3,
                 )
-                self._send_estop(EstopReason(1) if len(EstopReason) > 1 else EstopReason(0))
+                self._send_estop(EstopReason.FAULT)
             return True
         return False
 
