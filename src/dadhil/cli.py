@@ -193,17 +193,16 @@ def _scenario_with_rate(name: str, rate: float | None) -> str:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dadhil.rtloop import LoopOptions, encoder_timeout_periods, open_bus, run_controller
+    from dadhil.rtloop import LoopOptions, open_bus, run_controller
 
     scenario = load_scenario(_scenario_with_rate(args.scenario, args.rate))
-    duration = args.duration if args.duration is not None else scenario.duration_s
-    options = LoopOptions(
-        duration_s=duration,
+    options = LoopOptions.for_run(
+        scenario,
+        duration_s=args.duration,
+        timing=args.timing,
+        encoder_timeout_ms=args.encoder_timeout_ms,
         realtime=args.rt,
         cpu=args.cpu,
-        encoder_timeout_periods=encoder_timeout_periods(
-            args.encoder_timeout_ms, scenario.period_s, args.timing
-        ),
     )
     extra = {} if args.busy_poll_us is None else {"busy_poll_us": args.busy_poll_us}
     if extra and args.interface != "unixcan":

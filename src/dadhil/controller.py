@@ -62,6 +62,11 @@ class Allocation:
     bias: float
     u_max: float
 
+    @classmethod
+    def for_scenario(cls, scenario: Scenario, u_max: float) -> Allocation:
+        ctrl = scenario.controller
+        return cls(ctrl.drive == "dual", ctrl.bias_nm, u_max)
+
     def split(self, u: float) -> tuple[float, float]:
         if self.dual:
             if u >= 0.0:
@@ -101,8 +106,7 @@ class RegulatorController:
         self.design = design
         self.counts_per_rev = scenario.encoder.counts_per_rev
         self.reference = Reference(scenario.reference)
-        ctrl = scenario.controller
-        self.allocation = Allocation(ctrl.drive == "dual", ctrl.bias_nm, design.u_max)
+        self.allocation = Allocation.for_scenario(scenario, design.u_max)
         obs = design.observer
         self._n = obs.Az.shape[0]
         self._Az = [_floats(row) for row in obs.Az]
@@ -281,8 +285,7 @@ class PidController:
         self.gains = gains
         self.counts_per_rev = scenario.encoder.counts_per_rev
         self.reference = Reference(scenario.reference)
-        ctrl = scenario.controller
-        self.allocation = Allocation(ctrl.drive == "dual", ctrl.bias_nm, gains.u_max)
+        self.allocation = Allocation.for_scenario(scenario, gains.u_max)
         wf, T = gains.derivative_filter, gains.period
         self._alpha = 1.0 / (1.0 + wf * T)
         self._beta = wf / (1.0 + wf * T)

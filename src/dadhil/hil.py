@@ -33,7 +33,6 @@ from dadhil.errors import DadhilError
 from dadhil.rtloop import (
     ControlLoop,
     LoopOptions,
-    encoder_timeout_periods,
     open_bus,
     run_controller,
 )
@@ -174,14 +173,13 @@ def run_hil(opts: HilOptions) -> HilResult:
             channel = opts.channel or ""
             if not channel:
                 raise DadhilError("-i given without -c: name the channel too")
-        duration = opts.duration_s if opts.duration_s is not None else scenario.duration_s
-        options = LoopOptions(
-            duration_s=duration,
+        options = LoopOptions.for_run(
+            scenario,
+            duration_s=opts.duration_s,
+            timing=opts.timing,
+            encoder_timeout_ms=opts.encoder_timeout_ms,
             realtime=opts.realtime,
             cpu=opts.cpu,
-            encoder_timeout_periods=encoder_timeout_periods(
-                opts.encoder_timeout_ms, scenario.period_s, opts.timing
-            ),
         )
         with emulator_process(
             scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args

@@ -102,6 +102,27 @@ class LoopOptions:
     realtime: bool = False  # SCHED_FIFO + affinity
     cpu: int | None = None
 
+    @classmethod
+    def for_run(
+        cls,
+        scenario: Scenario,
+        *,
+        duration_s: float | None,
+        timing: str,
+        encoder_timeout_ms: float | None,
+        realtime: bool = False,
+        cpu: int | None = None,
+    ) -> LoopOptions:
+        """Options of a command-line run: the scenario's duration unless one is given."""
+        return cls(
+            duration_s=scenario.duration_s if duration_s is None else duration_s,
+            realtime=realtime,
+            cpu=cpu,
+            encoder_timeout_periods=encoder_timeout_periods(
+                encoder_timeout_ms, scenario.period_s, timing
+            ),
+        )
+
 
 @dataclass
 class CycleLog:
