@@ -129,12 +129,12 @@ def test_emulator_killed_puts_controller_in_safe(bus_env, tmp_path):
         )
         assert code == 1
         assert "encoder timeout" in err.strip().splitlines()[-1]
-        assert summary["cycles"] > 0  # what it recorded before the fault is kept
         # This shared VM stalls processes for milliseconds at times (README): a stall
-        # before the kill trips the same timeout early, one after it delays the
-        # reaction. Neither is the event under test, so up to four tries.
-        if summary["safe_entered_wall"] < killed:
+        # before the kill trips the same timeout early (maybe before RUNNING), one
+        # after it delays the reaction. Neither is the event under test: four tries.
+        if summary["cycles"] == 0 or summary["safe_entered_wall"] < killed:
             continue
+        assert summary["cycles"] > 100  # what it recorded before the fault is kept
         reaction = summary["safe_entered_wall"] - killed
         assert reaction < 0.05  # never far off, even on a bad try
         reactions.append(reaction)
