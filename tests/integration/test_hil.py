@@ -209,12 +209,14 @@ def _hil(tmp_path: Path, *args: str) -> subprocess.Popen[str]:
 def test_hil_leaves_no_process_or_socket(tmp_path):
     p = _hil(tmp_path, "--duration", "1", "--json", str(tmp_path / "h.json"))
     _, err = p.communicate(timeout=60)
-    assert p.returncode == 0, err
+    # 1: a host stall longer than the drives' 50 ms watchdog (README) ended it in SAFE;
+    # the subject here is what is left behind, which must be nothing either way.
+    assert p.returncode in (0, 1), err
     data = json.loads((tmp_path / "h.json").read_text())
     for key in ("rmse_rad", "rmse_steady_rad", "settling_time_s", "recovery_time_s",
                 "latency_p50_us", "latency_p99_us", "missed_cycles", "cycles"):  # fmt: skip
         assert key in data
-    assert data["cycles"] == 1000
+    assert data["cycles"] == 1000 or (p.returncode == 1 and data["cause"])
     assert list((tmp_path / "tmp").iterdir()) == []
     assert _leftovers(str(tmp_path)) == []
 
