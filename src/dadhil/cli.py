@@ -84,7 +84,8 @@ def _metrics_table(title: str, rows: Sequence[tuple[str, dict[str, Any]]]) -> Ta
     for _, header, _ in METRIC_COLUMNS:
         table.add_column(header, justify="right")
     for label, metrics in rows:
-        table.add_row(label, *(fmt_metric(k, metrics.get(k)) for k, _, _ in METRIC_COLUMNS))
+        cells = (fmt_metric(k, metrics.get(k), metrics) for k, _, _ in METRIC_COLUMNS)
+        table.add_row(label, *cells)
     return table
 
 

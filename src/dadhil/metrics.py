@@ -97,6 +97,7 @@ def tracking_metrics(
         else recovery_time(ta, ea, band, first, until=ev[1] if len(ev) > 1 else None),
         "max_abs_error_rad": float(np.max(np.abs(ea))),
         "band_rad": band,
+        "load_steps": len(ev),
     }
     if gap_crossings is not None:
         out["gap_crossings"] = int(gap_crossings)

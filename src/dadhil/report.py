@@ -31,10 +31,17 @@ METRIC_COLUMNS = (
 )
 
 
-def fmt_metric(key: str, value: Any) -> str:
+def fmt_metric(key: str, value: Any, metrics: dict[str, Any] | None = None) -> str:
+    """One table cell; ``metrics`` (the whole row) tells "never" from "no load step"."""
     for k, _, pattern in METRIC_COLUMNS:
         if k == key:
             if value is None:
+                if (
+                    key == "recovery_time_s"
+                    and metrics is not None
+                    and not metrics.get("load_steps")
+                ):
+                    return "-"
                 return "never" if key in ("settling_time_s", "recovery_time_s") else "-"
             return pattern.format(value)
     return str(value)
@@ -165,7 +172,7 @@ def compare_markdown(scenario: Scenario, results: dict[str, tuple[Variant, SimRe
         "| --- | " + " | ".join("---:" for _ in METRIC_COLUMNS) + " |",
     ]
     for variant, res in results.values():
-        cells = [fmt_metric(k, res.metrics.get(k)) for k, _, _ in METRIC_COLUMNS]
+        cells = [fmt_metric(k, res.metrics.get(k), res.metrics) for k, _, _ in METRIC_COLUMNS]
         lines.append(f"| {variant.label} | " + " | ".join(cells) + " |")
     lines.append(
         f"| the paper's own figures (no reference, no units given) | {PAPER_RMSE:g} | - | "
