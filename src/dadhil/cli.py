@@ -13,6 +13,7 @@ exits 1. Nothing already written is removed.
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 import tempfile
 import time
@@ -25,8 +26,8 @@ from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemaining
 from rich.table import Table
 
 from dadhil import __version__
-from dadhil.config import builtin_scenarios, load_scenario
-from dadhil.errors import DadhilError
+from dadhil.config import Scenario, builtin_scenarios, load_scenario
+from dadhil.errors import ConfigError, DadhilError
 
 EXIT_USAGE = 2
 EXIT_FAULT = 1
@@ -193,10 +194,23 @@ def _scenario_with_rate(name: str, rate: float | None) -> str:
     return str(path)
 
 
+def _load_with_rate(name: str, rate: float | None) -> Scenario:
+    """The scenario with ``--rate`` applied; a bad rate is reported as the option."""
+    path = _scenario_with_rate(name, rate)
+    try:
+        return load_scenario(path)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace(f"{path}: loop.rate_hz", "--rate")) from None
+    finally:
+        if path != name:
+            shutil.rmtree(Path(path).parent, ignore_errors=True)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from dadhil.rtloop import LoopOptions, open_bus, run_controller
 
-    scenario = load_scenario(_scenario_with_rate(args.scenario, args.rate))
+    _check_run_args(args)
+    scenario = _load_with_rate(args.scenario, args.rate)
     options = LoopOptions.for_run(
         scenario,
         duration_s=args.duration,
@@ -230,8 +244,20 @@ def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> in
     return 0
 
 
+def _check_run_args(args: argparse.Namespace) -> None:
+    if args.duration is not None and not 0.0 < args.duration <= 86400.0:
+        raise DadhilError(f"--duration {args.duration:g}: must be in (0, 86400] s")
+    if args.cpu is not None and args.cpu < 0:
+        raise DadhilError(f"--cpu {args.cpu}: must be a CPU number >= 0")
+
+
 def cmd_hil(args: argparse.Namespace) -> int:
     from dadhil.hil import HilOptions, run_hil
+    from firmware_sim.faults import parse_fault_option
+
+    _check_run_args(args)
+    for text in args.fault or ():
+        parse_fault_option(text)  # bad input ends here, before any process starts
 
     if (args.interface is None) != (args.channel is None):
         raise DadhilError("give both -i and -c, or neither (a private unixcan bus)")

@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from dadhil.config import Scenario, load_scenario
-from dadhil.errors import DadhilError
+from dadhil.errors import ConfigError, DadhilError
 from dadhil.rtloop import (
     ControlLoop,
     LoopOptions,
@@ -152,7 +152,12 @@ def run_hil(opts: HilOptions) -> HilResult:
     try:
         scenario_file = work / "scenario.toml"
         scenario_file.write_text(scenario_override(opts.scenario, opts.rate_hz, opts.timing))
-        scenario = load_scenario(str(scenario_file))
+        try:
+            scenario = load_scenario(str(scenario_file))
+        except ConfigError as exc:
+            raise ConfigError(
+                str(exc).replace(f"{scenario_file}: loop.rate_hz", "--rate")
+            ) from None
         env = dict(os.environ)
         bus_kwargs: dict[str, Any] = {}
         if opts.interface is None:

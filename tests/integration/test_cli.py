@@ -87,3 +87,22 @@ def test_bad_scenario_value_is_one_line(tmp_path):
     assert p.returncode == 2
     assert p.stderr.count("\n") == 1
     assert "mesh_stiffness_nm_rad" in p.stderr and str(f) in p.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (("hil", "--duration", "-1"), "--duration -1"),
+        (("hil", "--rate", "5"), "--rate = 5.0: out of range"),
+        (("hil", "--fault", "bogus:x=1"), "unknown kind 'bogus'"),
+        (("hil", "-i", "unixcan"), "give both -i and -c"),
+        (("run", "-i", "nosuchif", "-c", "x"), "cannot open CAN bus -i nosuchif -c x"),
+        (("emulate", "--scenario", "nosuch"), "unknown scenario 'nosuch'"),
+    ],
+)
+def test_bad_realtime_input_is_one_line_before_anything_starts(args, needle):
+    p = run(*args, "--quiet") if args[0] != "emulate" else run(*args)
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    assert needle in lines[0]
