@@ -185,13 +185,22 @@ def run_hil(opts: HilOptions) -> HilResult:
             encoder_timeout_ms=opts.encoder_timeout_ms,
             realtime=opts.realtime,
             cpu=opts.cpu,
+            # The emulator is ours: wait as long as its start takes (seconds of imports
+            # on a slow host), but stop at once if it exits (peer_alive below).
+            start_timeout_s=120.0,
         )
         with emulator_process(
             scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args
         ) as child:
             bus = open_bus(interface, channel, opts.bitrate, **bus_kwargs)
             try:
-                loop = run_controller(bus, scenario, options, dashboard=opts.dashboard)
+                loop = run_controller(
+                    bus,
+                    scenario,
+                    options,
+                    dashboard=opts.dashboard,
+                    peer_alive=lambda: child.poll() is None,
+                )
             finally:
                 bus.shutdown()
             summary = loop.result

@@ -94,7 +94,8 @@ class LoopOptions:
     ramp_s: float = 0.2  # preload ramp while the brake holds
     settle_s: float = 0.1  # hold after the ramp
     encoder_timeout_periods: float = 3.0
-    start_timeout_s: float = 10.0  # drives must be ARMED within this (wall) time
+    start_timeout_s: float = 10.0  # the first ENC_POS must come within this (wall) time
+    arm_timeout_s: float = 10.0  # drives ARMED this long after the first ENC_POS
     safe_window_s: float = 0.05  # drives must confirm the disarm within this
     e2e_burst: int = 5  # rejected frames ...
     e2e_window_s: float = 0.1  # ... within this window -> SAFE
@@ -112,10 +113,12 @@ class LoopOptions:
         encoder_timeout_ms: float | None,
         realtime: bool = False,
         cpu: int | None = None,
+        start_timeout_s: float = 10.0,
     ) -> LoopOptions:
         """Options of a command-line run: the scenario's duration unless one is given."""
         return cls(
             duration_s=scenario.duration_s if duration_s is None else duration_s,
+            start_timeout_s=start_timeout_s,
             realtime=realtime,
             cpu=cpu,
             encoder_timeout_periods=encoder_timeout_periods(
@@ -195,8 +198,10 @@ class ControlLoop:
         options: LoopOptions,
         controller: Controller | None = None,
         codec: Codec | None = None,
+        peer_alive: Callable[[], bool] | None = None,
     ) -> None:
         self.bus = bus
+        self.peer_alive = peer_alive  # e.g. "the emulator process still runs"
         self.scenario = scenario
         self.options = options
         self.codec = codec or Codec.load()
@@ -228,6 +233,7 @@ class ControlLoop:
         self.stop_requested: str | None = None
         self._rejects: deque[float] = deque()
         self._last_enc_rx: float | None = None
+        self._first_enc_rx: float | None = None
         self._k_enc = 0  # cycles since the loop started (encoder counter based)
         self._k_run = 0  # cycles since RUNNING
         self._last_hb = -math.inf
@@ -438,6 +444,9 @@ class ControlLoop:
                         # is late, not missing.
                         wait = max(0.0, self._last_enc_rx + enc_timeout - now) + 1e-4
                     else:
+                        if self.peer_alive is not None and not self.peer_alive():
+                            self.enter_safe("the emulator process exited before its first frame")
+                            continue
                         if now - self._started_wall > opt.start_timeout_s:
                             self.enter_safe(
                                 f"no ENC_POS frame within {opt.start_timeout_s:g} s: "
@@ -445,15 +454,19 @@ class ControlLoop:
                             )
                             continue
                         wait = 0.05
-                    if self.phase in (Phase.INIT, Phase.READY) and (
-                        now - self._started_wall > opt.start_timeout_s
+                    first = self._first_enc_rx
+                    if (
+                        self.phase in (Phase.INIT, Phase.READY)
+                        and first is not None
+                        and now - first > opt.arm_timeout_s
                     ):
                         states = ", ".join(
                             f"DRV{i + 1} {s.name if self.drive_seen[i] else 'silent'}"
                             for i, s in enumerate(self.drive_state)
                         )
                         self.enter_safe(
-                            f"drives not armed within {opt.start_timeout_s:g} s ({states})"
+                            f"drives not armed within {opt.arm_timeout_s:g} s of the first "
+                            f"encoder frame ({states})"
                         )
                         continue
                 msg = bus.recv(wait)
@@ -543,6 +556,8 @@ class ControlLoop:
         return False
 
     def _enc_tick(self, rx_time: float) -> None:
+        if self._first_enc_rx is None:
+            self._first_enc_rx = rx_time
         self._last_enc_rx = rx_time
         self._last_enc_wall = time.time()
         self._k_enc += 1
@@ -754,13 +769,14 @@ def run_controller(
     options: LoopOptions,
     *,
     dashboard: bool = False,
+    peer_alive: Callable[[], bool] | None = None,
 ) -> ControlLoop:
     """Run one controller on ``bus`` with signal handling and the optional dashboard.
 
     Returns the finished loop: ``.result`` is the summary, ``.log`` the per-cycle
     records, ``.cause`` why it went SAFE (None after a clean run).
     """
-    loop = ControlLoop(bus, scenario, options)
+    loop = ControlLoop(bus, scenario, options, peer_alive=peer_alive)
     if options.realtime:
         for w in apply_realtime(options.cpu):
             print(f"dadhil: warning: {w}", file=sys.stderr)

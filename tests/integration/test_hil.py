@@ -242,3 +242,11 @@ def test_drive_fault_mid_run_ends_in_safe_naming_it(tmp_path):
     assert p.returncode == 1
     last = err.strip().splitlines()[-1]
     assert "DRV1 FAULT (OVERTEMP)" in last
+
+
+def test_emulator_that_dies_at_start_is_reported_at_once():
+    started = time.monotonic()
+    res = run_hil(HilOptions(scenario="paper", duration_s=1.0, emulator_args=("--spin-us=5000",)))
+    assert time.monotonic() - started < 30  # not the 120 s start timeout
+    assert res.cause is not None
+    assert "emulator process exited" in res.cause and "--spin-us" in res.cause

@@ -1,0 +1,179 @@
+"""The real SocketCAN path, on vcan0 inside a QEMU micro-VM (tools/vm/).
+
+The host kernel has no CAN, so one VM boot (module fixture) runs
+tools/vm/socketcan-check.sh inside a guest with vcan0 up: can-utils' cansend /
+candump as independent peers of a python-can ``socketcan`` bus, then the
+emulator and the controller, both ``-i socketcan -c vcan0 --timing lockstep``
+(immune to the emulated CPU's slowness), with ``candump -L vcan0`` logging the
+bus. The assertions run on the host, on the files the guest wrote.
+
+Needs qemu-system-x86_64, a /boot/vmlinuz-* with its modules (Debian:
+qemu-system-x86 linux-image-amd64 busybox-static can-utils); skipped otherwise.
+About 100 s on a 2-core machine (TCG, no KVM).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import shutil
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+
+from dadhil.codec import Codec, EncoderPosition, EncoderStatus
+
+pytestmark = pytest.mark.vm
+
+REPO = Path(__file__).resolve().parents[2]
+DURATION_S = 0.5
+RATE_HZ = 1000.0  # the paper scenario's loop rate
+
+
+def _load_vm() -> ModuleType:
+    spec = importlib.util.spec_from_file_location("dadhil_tools_vm", REPO / "tools/vm/vm.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look the module up
+    spec.loader.exec_module(module)
+    return module
+
+
+class Run:
+    def __init__(self, result: Any) -> None:
+        self.result = result
+        self.dir: Path = result.out_dir
+
+    def text(self, name: str) -> str:
+        path = self.dir / name
+        return path.read_text(errors="replace") if path.exists() else ""
+
+    def json(self, name: str) -> Any:
+        text = self.text(name)
+        assert text, f"{name} not written by the guest; {self.diagnostics()}"
+        return json.loads(text)
+
+    def rc(self, name: str) -> int | None:
+        text = self.text(f"rc.{name}").strip()
+        return int(text) if text.lstrip("-").isdigit() else None
+
+    def frames(self) -> list[tuple[int, bytes]]:
+        """``candump -L`` lines: ``(timestamp) vcan0 181#0011...``."""
+        out = []
+        for line in self.text("candump.log").splitlines():
+            parts = line.split()
+            if len(parts) == 3 and "#" in parts[2]:
+                ident, data = parts[2].split("#", 1)
+                out.append((int(ident, 16), bytes.fromhex(data)))
+        return out
+
+    def diagnostics(self) -> str:
+        parts = [f"run directory {self.dir}", f"exit {self.result.returncode}"]
+        for name in ("setup.log", "times", "peer.out", "run.err", "stderr"):
+            text = self.text(name).strip()
+            if text:
+                parts.append(f"{name}: {text[-1500:]}")
+        parts.append("emulator.log tail: " + "\n".join(self.text("emulator.log").splitlines()[-8:]))
+        parts.append("console tail: " + "\n".join(self.text("console.log").splitlines()[-15:]))
+        return "\n".join(parts)
+
+
+@pytest.fixture(scope="module")
+def vm_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    if shutil.which("qemu-system-x86_64") is None:
+        pytest.skip("qemu-system-x86_64 not installed (apt-get install qemu-system-x86)")
+    vm = _load_vm()
+    try:
+        vm.check_host()
+    except vm.VmUnavailable as exc:
+        pytest.skip(f"no VM: {exc}")
+    if shutil.which("candump") is None or shutil.which("cansend") is None:
+        pytest.skip("can-utils not installed (apt-get install can-utils)")
+    out = tmp_path_factory.mktemp("vm")
+    result = vm.run_in_vm(
+        ["sh", "tools/vm/socketcan-check.sh", sys.executable, str(DURATION_S)],
+        timeout=900.0,
+        out_dir=out,
+        cwd=REPO,
+    )
+    run = Run(result)
+    print(
+        f"\nVM run: {result.wall_s:.1f} s wall (boot included), guest script "
+        f"{result.cmd_s if result.cmd_s is None else round(result.cmd_s, 1)} s; "
+        f"steps: {run.text('times').strip()!r}"
+    )
+    assert not result.timed_out, run.diagnostics()
+    assert result.returncode == 0, run.diagnostics()
+    return run
+
+
+def test_vcan0_was_brought_up(vm_run: Run) -> None:
+    assert "failed" not in vm_run.text("setup.log"), vm_run.diagnostics()
+
+
+def test_cansend_frame_reaches_python_can_socketcan_and_decodes(vm_run: Run) -> None:
+    assert vm_run.rc("peer") == 0, vm_run.diagnostics()
+    peer = vm_run.json("peer.json")
+    assert peer["channel_info"] == "socketcan channel 'vcan0'"
+    got = peer["received"]
+    assert got is not None, "the socketcan bus received nothing from cansend"
+    expected = (
+        Codec.load().encoder("ENC_POS").encode(EncoderPosition(123456, -1.234, EncoderStatus(0)))
+    )
+    assert got == {"id": 0x181, "data": expected.hex(), "extended": False, "dlc": 8}
+    assert peer["decoded_name"] == "ENC_POS"
+    assert peer["decoded_equal"] is True
+
+
+def test_candump_sees_frame_sent_by_python_can_socketcan(vm_run: Run) -> None:
+    peer = vm_run.json("peer.json")
+    frames = vm_run.frames()
+    assert frames[:2] == [
+        (0x181, bytes.fromhex(peer["received"]["data"])),  # cansend, looped back by vcan
+        (0x101, bytes.fromhex(peer["drv1_cmd_sent"])),  # our bus.send, seen by candump
+    ], frames[:4]
+
+
+def test_lockstep_controller_run_on_vcan0_is_clean(vm_run: Run) -> None:
+    summary = vm_run.json("run.json")
+    assert vm_run.rc("run") == 0, vm_run.diagnostics()
+    assert summary["cause"] is None, summary["cause"]
+    assert summary["cycles"] == round(DURATION_S * RATE_HZ)
+    assert summary["lost_encoder_frames"] == 0
+    assert summary["sequence_gaps"] == 0
+    assert summary["missed_cycles"] == 0
+    assert not any(summary["rejected"].values()), summary["rejected"]
+    assert summary["estop_sent"] is False
+
+
+def test_emulator_on_vcan0_saw_every_command(vm_run: Run) -> None:
+    emu = vm_run.json("emulator.json")
+    text = json.dumps(emu)
+    assert vm_run.rc("emulator") == 0, vm_run.diagnostics()
+    assert "lockstep" in text
+    log = vm_run.text("emulator.log")
+    assert "rejected: dlc 0, crc 0, stale 0, counter_jump 0" in log, log[-2000:]
+    assert "TIMEOUT 0, HEARTBEAT 0; DRV2 TIMEOUT 0, HEARTBEAT 0" in log, log[-2000:]
+
+
+def test_candump_logged_the_whole_exchange_with_valid_e2e(vm_run: Run) -> None:
+    """candump, an independent tool, saw our processes' frames; each passes E2E in order."""
+    frames = vm_run.frames()[2:]  # after the two peer-check frames
+    ids = [i for i, _ in frames]
+    for ident in (0x181, 0x101, 0x102, 0x201, 0x202, 0x701):
+        assert ident in ids, f"candump saw no {ident:03X} frame"
+    n_run = round(DURATION_S * RATE_HZ)
+    assert ids.count(0x181) > n_run
+    assert ids.count(0x101) >= ids.count(0x181) - 1
+    assert ids.count(0x102) >= ids.count(0x181) - 1
+    codec = Codec.load()
+    rx = codec.receiver(None, max_counter_jump=1)  # every message, no frame may be lost
+    for k, (ident, data) in enumerate(frames):
+        rx.decode(ident, data)  # raises on a bad DLC, CRC, or a counter not +1
+        assert len(data) == 8, (k, ident, data)
+    stats = rx.stats
+    assert stats.accepted == len(frames)
+    assert stats.rejected == 0
