@@ -25,7 +25,8 @@ How it works:
    mounts ``out`` at ``/vmout`` and ``cache`` at ``/vmcache`` inside it and
    ``switch_root``s into it, running ``/vmout/stage2.sh`` (written by the host for
    this run).
-4. ``stage2.sh`` mounts ``/proc``, ``/sys``, ``/dev``, a tmpfs ``/tmp`` and
+4. ``stage2.sh`` mounts ``/proc``, ``/sys``, ``/dev`` (``/tmp`` stays the overlay's,
+   so a checkout under the host's ``/tmp`` is visible) and
    ``/run``, loads ``vcan`` with the root's ``modprobe`` (the kernel version of the
    installed ``linux-image-amd64``, not the host's), brings ``vcan0`` up, changes to
    the caller's working directory and runs the command with the caller's ``PATH``,
@@ -122,7 +123,8 @@ mount -t devtmpfs devtmpfs /dev
 mkdir -p /dev/pts /dev/shm
 mount -t devpts devpts /dev/pts
 mount -t tmpfs tmpfs /dev/shm
-mount -t tmpfs tmpfs /tmp
+# No tmpfs over /tmp: the overlay root is writable already, and a checkout (or the
+# caller's working directory) may live under the host's /tmp.
 mount -t tmpfs tmpfs /run
 echo 1 > /proc/sys/kernel/sysrq
 ip link set lo up
