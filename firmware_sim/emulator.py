@@ -325,20 +325,34 @@ class Rig:
             self.pair[0] = is_pair = True
         elif frame_id == self._pair_ids[1]:
             self.pair[1] = is_pair = True
-        payload = bytes(data)
-        if self.plan.has_frame_faults(name):
-            fate = self.plan.frame_fate(name, self.scenario_time)
-            if fate.drop:
-                return is_pair
-            if fate.corrupt:
-                payload = self._corrupt(name, payload)
-            steps = round(fate.delay_s / self.dt)
-            if steps > 0:
-                self._seq += 1
-                heapq.heappush(self._inbox, (self.j + steps, self._seq, frame_id, payload))
-                return is_pair
-        self._deliver(name, frame_id, payload)
+        payload = self._apply_frame_faults(
+            name, bytes(data), self.scenario_time, self._inbox, frame_id
+        )
+        if payload is not None:
+            self._deliver(name, frame_id, payload)
         return is_pair
+
+    def _apply_frame_faults(
+        self, name: str, data: bytes, s: float, queue: list[Any], key: Any
+    ) -> bytes | None:
+        """Injected drop / corruption / delay of one frame, in either direction.
+
+        Returns the (maybe corrupted) frame to handle now, or None when it was
+        dropped or queued on ``queue`` (keyed by ``key``) for its delayed time.
+        """
+        if not self.plan.has_frame_faults(name):
+            return data
+        fate = self.plan.frame_fate(name, s)
+        if fate.drop:
+            return None
+        if fate.corrupt:
+            data = self._corrupt(name, data)
+        steps = round(fate.delay_s / self.dt)
+        if steps > 0:
+            self._seq += 1
+            heapq.heappush(queue, (self.j + steps, self._seq, key, data))
+            return None
+        return data
 
     def _corrupt(self, name: str, data: bytes) -> bytes:
         index = self._crc_byte[name]
@@ -558,19 +572,8 @@ class Rig:
             encoder.reset(frozen)
         elif self._frozen:
             self._frozen.pop(name, None)
-        data = encoder.pack(*values)
-        if self.plan.has_frame_faults(name):
-            fate = self.plan.frame_fate(name, s)
-            if fate.drop:
-                return None
-            if fate.corrupt:
-                data = self._corrupt(name, data)
-            steps = round(fate.delay_s / self.dt)
-            if steps > 0:
-                self._seq += 1
-                heapq.heappush(self._outbox, (self.j + steps, self._seq, name, data))
-                return None
-        return self._emit(name, data)
+        data = self._apply_frame_faults(name, encoder.pack(*values), s, self._outbox, name)
+        return None if data is None else self._emit(name, data)
 
     def _emit(self, name: str, data: bytes) -> Outgoing | None:
         if self.plan.silent(self.scenario_time):
