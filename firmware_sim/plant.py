@@ -314,14 +314,15 @@ class PeriodStepper:
 
     def period(self, cmd1: float, cmd2: float, load: float) -> None:
         x, p = self.x, self.p
-        flags1 = flags2 = 0
         if self.delay_steps:
             prev1, prev2 = self.applied
             advance(x, p, prev1, prev2, load, self.delay_steps)
-            flags1, flags2 = int(x[S.LIMIT1]), int(x[S.LIMIT2])
         if self.rest:
-            advance(x, p, cmd1, cmd2, load, self.rest)
-            # The limit flags cover the whole period, not only its last part.
-            x[S.LIMIT1] = flags1 | int(x[S.LIMIT1])
-            x[S.LIMIT2] = flags2 | int(x[S.LIMIT2])
+            if self.delay_steps:  # the limit flags cover the whole period, both parts
+                flags1, flags2 = int(x[S.LIMIT1]), int(x[S.LIMIT2])
+                advance(x, p, cmd1, cmd2, load, self.rest)
+                x[S.LIMIT1] = flags1 | int(x[S.LIMIT1])
+                x[S.LIMIT2] = flags2 | int(x[S.LIMIT2])
+            else:
+                advance(x, p, cmd1, cmd2, load, self.rest)
         self.applied = (cmd1, cmd2)
