@@ -875,17 +875,25 @@ class Emulator:
             self._flush_log()
         return self.summary()
 
-    def _run_lockstep(self) -> None:
-        rig, source = self.rig, self.source
-        usable = self._usable
-        while not self._stop:  # the controller is on the bus once it has sent a frame
+    def _receive_until(self, done: Callable[[], bool] | None) -> None:
+        """Block on the bus handing usable frames to the rig until ``done()`` or a stop.
+
+        With ``done=None``: until one usable frame has been handled.
+        """
+        source, usable, rig = self.source, self._usable, self.rig
+        while not self._stop and (done is None or not done()):
             msg = source.poll()
             if msg is None:
                 source.wait(None)
                 continue
             if usable(msg):
                 rig.receive(msg.arbitration_id, msg.data)
-                break
+                if done is None:
+                    return
+
+    def _run_lockstep(self) -> None:
+        rig = self.rig
+        self._receive_until(None)  # the controller is on the bus once it has sent a frame
         if self._stop:
             return
         self._send(rig.boundary())
@@ -894,13 +902,7 @@ class Emulator:
             if rig.j >= self.duration_j:
                 self.stop("duration reached")
                 break
-            while not rig.pair_complete and not self._stop:
-                msg = source.poll()
-                if msg is None:
-                    source.wait(None)
-                    continue
-                if usable(msg):
-                    rig.receive(msg.arbitration_id, msg.data)
+            self._receive_until(lambda: rig.pair_complete)
             if self._stop:
                 break
             self._send(rig.step_period())

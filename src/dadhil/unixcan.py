@@ -509,15 +509,8 @@ class UnixCanBus(can.BusABC):
                 except BlockingIOError:
                     if not self._send_blocking(datagram, path, deadline):
                         missed.append(path)
-                except ConnectionRefusedError:
-                    self._drop_peer(path, stale=True)
-                except FileNotFoundError:
-                    self._drop_peer(path, stale=False)
                 except OSError as exc:
-                    raise UnixCanOperationError(
-                        f"unixcan: send to {path} failed: {exc.strerror or exc}",
-                        error_code=exc.errno,
-                    ) from exc
+                    self._send_failed(path, exc)
             self._frames_sent += 1
             self._bits_sent += bits
             self._busy_sent += busy
@@ -550,15 +543,20 @@ class UnixCanBus(can.BusABC):
             sock.sendto(datagram, 0, path)
         except BlockingIOError:
             return False
-        except ConnectionRefusedError:
-            self._drop_peer(path, stale=True)
-        except FileNotFoundError:
-            self._drop_peer(path, stale=False)
         except OSError as exc:
+            self._send_failed(path, exc)
+        return True
+
+    def _send_failed(self, path: str, exc: OSError) -> None:
+        """A send to one peer failed: drop a peer that is gone, raise anything else."""
+        if isinstance(exc, ConnectionRefusedError):
+            self._drop_peer(path, stale=True)  # its process died: remove the stale socket
+        elif isinstance(exc, FileNotFoundError):
+            self._drop_peer(path, stale=False)  # it left
+        else:
             raise UnixCanOperationError(
                 f"unixcan: send to {path} failed: {exc.strerror or exc}", error_code=exc.errno
             ) from exc
-        return True
 
     # --- receive ----------------------------------------------------------
 
