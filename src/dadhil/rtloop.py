@@ -127,6 +127,9 @@ class LoopOptions:
         )
 
 
+NO_READING = int(np.iinfo(np.int64).min)  # CycleLog.counts of a cycle without a valid reading
+
+
 @dataclass
 class CycleLog:
     """Preallocated per-cycle records of the RUNNING phase (no allocation per cycle)."""
@@ -364,7 +367,7 @@ class ControlLoop:
                 lg.sent_wall[i] = wall
                 lg.done_wall[i] = done_wall
                 lg.bus_ts[i] = bus_ts
-                lg.counts[i] = counts if counts is not None else np.iinfo(np.int64).min
+                lg.counts[i] = counts if counts is not None else NO_READING
                 lg.k[i] = self._k_run
                 lg.u[i] = ctrl.u
                 lg.tau1[i] = tau1
@@ -493,7 +496,6 @@ class ControlLoop:
                         self._on_reject("ENC_POS", exc, rx_time)
                         lost = 0
                         if isinstance(exc, CounterJumpError):
-                            self._counter_gaps += 1
                             lost = self._frames_lost(data)
                         self._enc_tick(rx_time)
                         if self.phase is not Phase.SAFE:
@@ -581,7 +583,7 @@ class ControlLoop:
             return 0
         lost = max(0, (counter - last) % 16 - 1)
         if lost:
-            self._counter_gaps += 0 if lost == 0 else 1
+            self._counter_gaps += 1
         self._lost_frames += lost
         return lost
 
@@ -618,7 +620,7 @@ class ControlLoop:
             cmd_iv = np.diff(lg.sent[:n]) * 1e6
             per_us = self.period * 1e6
             counts = lg.counts[:n]
-            valid = counts != np.iinfo(np.int64).min
+            valid = counts != NO_READING
             t = lg.k[:n] * self.period
             ref = np.array([self.controller.reference(tk)[0] for tk in t])  # type: ignore[attr-defined]
             theta = np.array(
