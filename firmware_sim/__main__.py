@@ -34,9 +34,9 @@ from typing import Any, NoReturn
 
 import can
 
-from dadhil.codec import Codec
 from dadhil.config import FaultConfig, Scenario, load_scenario
 from dadhil.errors import ConfigError, DadhilError
+from dadhil.protocol.codec import Codec
 from firmware_sim.emulator import (
     RELEASE_MODES,
     Emulator,

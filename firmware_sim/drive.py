@@ -3,8 +3,8 @@
 What it is for
     One :class:`DriveFirmware` per drive decides what the drive does with the
     frames the controller sends and with the passing of time: its state (the
-    DBC value table :class:`~dadhil.codec.DriveState`), its latched fault bits
-    (:class:`~dadhil.codec.DriveFault`) and the torque it hands to its power
+    DBC value table :class:`~dadhil.protocol.codec.DriveState`), its latched fault bits
+    (:class:`~dadhil.protocol.codec.DriveFault`) and the torque it hands to its power
     stage. The emulator (:mod:`firmware_sim.emulator`) steps it with plant time
     and applies :attr:`DriveFirmware.output` to the truth plant, where the
     torque clamp, the slew limit and the current-loop lag live.
@@ -52,7 +52,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from dadhil.codec import DriveFault, DriveMode, DriveState
+from dadhil.protocol.codec import DriveFault, DriveMode, DriveState, fault_names
 
 __all__ = ["TIME_TOLERANCE_S", "DriveFirmware", "DriveTiming", "Transition"]
 
@@ -94,16 +94,11 @@ class Transition:
     def describe(self) -> str:
         text = f"t={self.t:.4f} s {self.drive}: {self.old.name} -> {self.new.name}"
         if self.new is DriveState.FAULT:
-            text += f" ({_fault_names(self.faults)})"
+            text += f" ({fault_names(self.faults)})"
         text += f" [{self.cause}]"
         if self.detail:
             text += f" {self.detail}"
         return text
-
-
-def _fault_names(faults: DriveFault) -> str:
-    names = [f.name for f in DriveFault if f and f in faults and f.name]
-    return "|".join(names) if names else "NONE"
 
 
 class DriveFirmware:

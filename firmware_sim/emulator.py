@@ -34,7 +34,7 @@ Start fixture (release)
 
     * ``release="running"`` (the default): when a valid CTRL_HEARTBEAT says
       RUNNING. This is the controller's announcement that its run starts
-      (``dadhil.rtloop`` arms the drives, ramps the preload in against the
+      (``dadhil.node.loop`` arms the drives, ramps the preload in against the
       brake, then sends it), so scenario time 0 is its first running cycle;
     * ``release="armed"``: the first instant a drive is ARMED;
     * ``release="start"``: at t = 0; the plant runs through the boot, unpowered.
@@ -128,7 +128,8 @@ from typing import Any
 import can
 import numpy as np
 
-from dadhil.codec import (
+from dadhil.config import Scenario
+from dadhil.protocol.codec import (
     Codec,
     ControllerState,
     DriveState,
@@ -137,8 +138,7 @@ from dadhil.codec import (
     FrameError,
     Node,
 )
-from dadhil.config import Scenario
-from dadhil.encoder import TWO_PI, quantize
+from dadhil.protocol.encoder import TWO_PI, quantize
 from firmware_sim.drive import DriveFirmware, DriveTiming, Transition
 from firmware_sim.faults import EMULATOR_RECEIVES, EMULATOR_SENDS, FaultPlan
 from firmware_sim.plant import (

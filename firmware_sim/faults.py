@@ -47,9 +47,9 @@ from typing import Any, get_type_hints
 
 import numpy as np
 
-from dadhil.codec import DriveFault
 from dadhil.config import FAULT_KINDS, FaultConfig
 from dadhil.errors import ConfigError
+from dadhil.protocol.codec import DriveFault
 
 __all__ = [
     "EMULATOR_RECEIVES",

@@ -3,7 +3,7 @@
 One cycle is what the controller does per encoder sample: decode one ENC_POS
 frame with its E2E check (CRC, DLC, alive counter) and encode the two drive
 commands with counter and CRC. The cantools column does the same work with
-``cantools`` encode/decode and the reference CRC of :mod:`dadhil.crc`; it is
+``cantools`` encode/decode and the reference CRC of :mod:`dadhil.protocol.crc`; it is
 the baseline the generated codec has to beat.
 
 Each figure is the median over ``--repeat`` runs of ``--iterations`` cycles,
@@ -29,8 +29,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from dadhil import crc
-from dadhil.codec import Codec, DriveMode, ProtocolError
+from dadhil.protocol import crc
+from dadhil.protocol.codec import Codec, DriveMode, ProtocolError
 
 BUDGET_US = 3.0
 """Target for one dadhil cycle (issue requirement)."""
@@ -89,7 +89,7 @@ def _build_loops(codec: Codec) -> dict[str, Callable[[int], None]]:
     rx_typed = codec.receiver("CTRL")
     decode_typed = rx_typed.decode
     enc1, enc2 = codec.encoder("DRV1_CMD"), codec.encoder("DRV2_CMD")
-    from dadhil.codec import DriveCommand
+    from dadhil.protocol.codec import DriveCommand
 
     torque_mode = DriveMode.TORQUE
 

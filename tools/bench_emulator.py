@@ -44,8 +44,8 @@ from typing import Any
 import can
 import numpy as np
 
-from dadhil.codec import Codec, DriveMode
 from dadhil.config import load_scenario
+from dadhil.protocol.codec import Codec, DriveMode
 
 CHANNEL = "bench"
 

@@ -23,9 +23,9 @@ import os
 import sys
 from typing import Any
 
+from dadhil.app.hil import HilOptions, run_hil
+from dadhil.app.sim import simulate
 from dadhil.config import load_scenario
-from dadhil.hil import HilOptions, run_hil
-from dadhil.sim import simulate
 
 TIMING_KEYS = (
     "cycles",

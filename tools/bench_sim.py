@@ -21,8 +21,8 @@ import time
 
 
 def measure(scenario: str, repeats: int, observer: str | None) -> dict[str, float]:
+    from dadhil.app.sim import simulate
     from dadhil.config import load_scenario
-    from dadhil.sim import simulate
 
     sc = load_scenario(scenario)
     if observer:

@@ -1,3 +1,3 @@
-from dadhil.cli import main
+from dadhil.app.cli import main
 
 raise SystemExit(main())

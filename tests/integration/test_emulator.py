@@ -27,7 +27,7 @@ from typing import Any
 import can
 import pytest
 
-from dadhil.codec import Codec, CrcError, DriveFault, DriveMode, DriveState
+from dadhil.protocol.codec import Codec, CrcError, DriveFault, DriveMode, DriveState
 
 pytestmark = pytest.mark.integration
 

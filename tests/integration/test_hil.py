@@ -15,11 +15,11 @@ import can
 import numpy as np
 import pytest
 
-from dadhil.codec import Codec, DriveFault, DriveState
+from dadhil.app.hil import HilOptions, run_hil
+from dadhil.app.sim import simulate
 from dadhil.config import load_scenario
-from dadhil.encoder import quantize
-from dadhil.hil import HilOptions, run_hil
-from dadhil.sim import simulate
+from dadhil.protocol.codec import Codec, DriveFault, DriveState
+from dadhil.protocol.encoder import quantize
 
 pytestmark = pytest.mark.integration
 

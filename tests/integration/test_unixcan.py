@@ -25,9 +25,9 @@ from typing import Any
 import can
 import pytest
 
-from dadhil.busload import frame_bits
+from dadhil.bus.busload import frame_bits
+from dadhil.bus.unixcan import ENV_BASE_DIR, UnixCanBus
 from dadhil.errors import BusError
-from dadhil.unixcan import ENV_BASE_DIR, UnixCanBus
 
 pytestmark = pytest.mark.integration
 

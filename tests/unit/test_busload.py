@@ -1,10 +1,10 @@
-"""Frame-length formulas of dadhil.busload against known values and hand counts."""
+"""Frame-length formulas of dadhil.bus.busload against known values and hand counts."""
 
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dadhil.busload import (
+from dadhil.bus.busload import (
     ERROR_FRAME_BITS,
     FD_LENGTHS,
     FrameBits,

@@ -1,4 +1,4 @@
-"""The E2E codec (dadhil.codec): equivalence with cantools, E2E checks, fuzzing."""
+"""The E2E codec (dadhil.protocol.codec): equivalence with cantools, E2E checks, fuzzing."""
 
 from __future__ import annotations
 
@@ -15,8 +15,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dadhil import crc
-from dadhil.codec import (
+from dadhil.errors import ProtocolError
+from dadhil.protocol import crc
+from dadhil.protocol.codec import (
     Codec,
     ControllerState,
     CounterJumpError,
@@ -41,7 +42,6 @@ from dadhil.codec import (
     StaleCounterError,
     UnknownIdError,
 )
-from dadhil.errors import ProtocolError
 
 ROOT = Path(__file__).resolve().parents[2]
 DBC = ROOT / "dbc" / "dadhil.dbc"

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dadhil.config import load_scenario
-from dadhil.controller import Allocation, Reference, RegulatorController, build_controller
-from dadhil.encoder import counts_to_rad, quantize
+from dadhil.control.controller import Allocation, Reference, RegulatorController, build_controller
+from dadhil.protocol.encoder import counts_to_rad, quantize
 
 
 @pytest.fixture(scope="module")

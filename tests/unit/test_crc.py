@@ -1,4 +1,4 @@
-"""CRC-8 SAE J1850 and the E2E checksum (dadhil.crc)."""
+"""CRC-8 SAE J1850 and the E2E checksum (dadhil.protocol.crc)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from dadhil import crc
+from dadhil.protocol import crc
 
 
 def _bitwise_crc8(data: bytes, poly: int = 0x1D, init: int = 0xFF, xor_out: int = 0xFF) -> int:

@@ -14,8 +14,8 @@ from typing import Any
 import cantools
 import pytest
 
-from dadhil.codec import Codec, DbcContractError, default_dbc_path
 from dadhil.errors import ConfigError, ProtocolError
+from dadhil.protocol.codec import Codec, DbcContractError, default_dbc_path
 
 ROOT = Path(__file__).resolve().parents[2]
 DBC = ROOT / "dbc" / "dadhil.dbc"

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dadhil.config import load_scenario
-from dadhil.design import (
+from dadhil.control.design import (
     delay_augmented,
     design_model,
     design_pid,
@@ -149,7 +149,7 @@ def test_discretize_delay_splits_input(paper):
 
 
 def test_unstabilizable_design_is_refused(paper, monkeypatch):
-    import dadhil.design as design
+    import dadhil.control.design as design
 
     real = design.design_model
 
@@ -171,7 +171,7 @@ def test_unobservable_observer_is_refused(paper):
 
 def test_pid_rule_places_rigid_poles(paper):
     g = design_pid(paper)
-    from dadhil.design import rigid_model
+    from dadhil.control.design import rigid_model
 
     rig = rigid_model(paper.plant, 2)
     b = rig.viscous + rig.preload_friction * rig.gear_ratio * paper.controller.bias_nm

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dadhil.codec import Codec, DriveFault
 from dadhil.config import FaultConfig
 from dadhil.errors import ConfigError
+from dadhil.protocol.codec import Codec, DriveFault
 from firmware_sim.faults import FaultPlan, parse_fault_option, validate_faults
 
 MESSAGES = tuple(Codec.load().messages)

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dadhil.codec import Codec, CrcError, DriveFault, DriveMode, DriveState, EncoderStatus
 from dadhil.config import FaultConfig, Scenario, load_scenario
-from dadhil.encoder import quantize
+from dadhil.protocol.codec import Codec, CrcError, DriveFault, DriveMode, DriveState, EncoderStatus
+from dadhil.protocol.encoder import quantize
 from firmware_sim.emulator import Outgoing, Rig, load_torque
 from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
 

@@ -7,8 +7,8 @@ import threading
 import can
 import pytest
 
-from dadhil.codec import Codec, DriveMode, DriveState
 from dadhil.config import load_scenario
+from dadhil.protocol.codec import Codec, DriveMode, DriveState
 from firmware_sim.emulator import Emulator
 
 CODEC = Codec.load()

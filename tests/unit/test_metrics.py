@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dadhil.metrics import recovery_time, rmse, settling_time, tracking_metrics
+from dadhil.control.metrics import recovery_time, rmse, settling_time, tracking_metrics
 
 
 def test_rmse_whole_and_steady():

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
+from dadhil.app.sim import load_torque_schedule, simulate
 from dadhil.config import load_scenario
-from dadhil.design import rigid_model
-from dadhil.sim import load_torque_schedule, simulate
+from dadhil.control.design import rigid_model
 
 
 @pytest.fixture(scope="module")

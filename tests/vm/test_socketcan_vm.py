@@ -24,7 +24,7 @@ from typing import Any
 
 import pytest
 
-from dadhil.codec import Codec, EncoderPosition, EncoderStatus
+from dadhil.protocol.codec import Codec, EncoderPosition, EncoderStatus
 
 pytestmark = pytest.mark.vm
 

@@ -16,7 +16,7 @@ import time
 
 import can
 
-from dadhil.codec import Codec, DriveCommand, DriveMode, EncoderPosition, EncoderStatus
+from dadhil.protocol.codec import Codec, DriveCommand, DriveMode, EncoderPosition, EncoderStatus
 
 
 def main() -> int:

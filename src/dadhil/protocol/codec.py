@@ -13,7 +13,7 @@ What it is for
 
 E2E protection (AUTOSAR E2E profile 1 style)
     Every frame carries a 4-bit alive ``Counter`` and a ``CRC`` byte:
-    CRC-8 SAE J1850 (:mod:`dadhil.crc`) over the data ID (the frame ID as two
+    CRC-8 SAE J1850 (:mod:`dadhil.protocol.crc`) over the data ID (the frame ID as two
     bytes, little-endian) and every payload byte except the CRC byte.
 
     * Sender: a :class:`MessageEncoder` owns the counter of its message; it
@@ -76,8 +76,8 @@ from typing import Any, NamedTuple
 
 import cantools.database
 
-from dadhil import crc as _crc
 from dadhil.errors import ConfigError, ProtocolError
+from dadhil.protocol import crc as _crc
 
 __all__ = [
     "DEFAULT_MAX_COUNTER_JUMP",
@@ -113,6 +113,7 @@ __all__ = [
     "UnknownIdError",
     "Values",
     "default_dbc_path",
+    "fault_names",
     "required_signals",
 ]
 
@@ -233,6 +234,22 @@ class DriveFault(enum.IntFlag):
     OVERTEMP = 32
     OVERSPEED = 64
     INTERNAL = 128
+
+
+def fault_names(faults: int) -> str:
+    """DRVx_STATUS ``Fault`` bits as ``"TIMEOUT|ESTOP"``; ``"NONE"`` when no bit is set.
+
+    Bits the DBC does not name are shown as their value (``"0x100"``).
+    """
+    known = 0
+    names = []
+    for bit in DriveFault:
+        if bit.value and faults & bit.value:
+            names.append(str(bit.name))
+            known |= bit.value
+    if faults & ~known:
+        names.append(hex(faults & ~known))
+    return "|".join(names) if names else "NONE"
 
 
 class EncoderStatus(enum.IntEnum):
@@ -530,7 +547,7 @@ def _physical(sig: SignalSpec, raw: str) -> str:
 
 
 def _compile(source: str, namespace: dict[str, Any], label: str) -> Any:
-    code = compile(source, f"<dadhil.codec {label}>", "exec")
+    code = compile(source, f"<dadhil.protocol.codec {label}>", "exec")
     exec(code, namespace)
     return namespace["_make"]()
 
@@ -1143,7 +1160,7 @@ def _check_contract(
         if table != expected:
             problems.append(
                 f"{where}: signal {sig_name} value table {table} does not match "
-                f"dadhil.codec.{enum_cls.__name__} {expected}"
+                f"dadhil.protocol.codec.{enum_cls.__name__} {expected}"
             )
 
 

@@ -28,8 +28,8 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from dadhil.config import ReferenceConfig, Scenario
-from dadhil.design import PidGains, RegulatorDesign, design_pid, design_regulator
-from dadhil.encoder import counts_to_rad
+from dadhil.control.design import PidGains, RegulatorDesign, design_pid, design_regulator
+from dadhil.protocol.encoder import counts_to_rad
 
 
 class Reference:

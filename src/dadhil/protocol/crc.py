@@ -7,7 +7,7 @@ input nor output reflected (check value ``crc8_sae_j1850(b"123456789") ==
 two bytes, little-endian) followed by every payload byte except the CRC byte.
 
 This module is the readable reference: a 256-entry table built at import and a
-byte loop. The generated fast path in :mod:`dadhil.codec` uses the same table
+byte loop. The generated fast path in :mod:`dadhil.protocol.codec` uses the same table
 with the loop unrolled per message; tests pin both to each other and to the
 known check value. Pure functions, no state; ``data`` is any bytes-like object.
 """

@@ -1,6 +1,6 @@
 """Tables, plots and the ablation study: what ``dadhil sim`` and ``dadhil compare`` show.
 
-Imperative shell around :mod:`dadhil.sim` and :mod:`dadhil.metrics`: it runs
+Imperative shell around :mod:`dadhil.app.sim` and :mod:`dadhil.control.metrics`: it runs
 simulations, formats their metrics and writes files. Plots use matplotlib's
 Agg backend, so no display is needed.
 """
@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from dadhil.app.sim import SimResult, simulate
 from dadhil.config import Scenario
-from dadhil.sim import SimResult, simulate
 
 PAPER_RMSE = 0.18
 PAPER_SETTLING_S = 2.4

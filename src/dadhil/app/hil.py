@@ -3,7 +3,7 @@
 It makes a private ``unixcan`` bus (a fresh 0700 directory, removed at the end)
 unless ``-i/-c`` name one (e.g. ``-i socketcan -c vcan0``), starts
 ``firmware_sim`` as a **separate process** on it, runs the controller loop of
-:mod:`dadhil.rtloop` in this process, then stops both and reports tracking and
+:mod:`dadhil.node.loop` in this process, then stops both and reports tracking and
 timing metrics. The emulator gets the same scenario, with the command-line
 overrides (rate, timing) written into a small scenario file that inherits it.
 
@@ -30,7 +30,7 @@ from typing import Any
 
 from dadhil.config import Scenario, load_scenario
 from dadhil.errors import ConfigError, DadhilError
-from dadhil.rtloop import (
+from dadhil.node.loop import (
     ControlLoop,
     LoopOptions,
     open_bus,

@@ -20,9 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dadhil.config import Scenario
-from dadhil.controller import Controller, build_controller
-from dadhil.encoder import quantize
-from dadhil.metrics import tracking_metrics
+from dadhil.control.controller import Controller, build_controller
+from dadhil.control.metrics import tracking_metrics
+from dadhil.protocol.encoder import quantize
 from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
 
 FloatArray = NDArray[Any]

@@ -46,7 +46,7 @@ directories are created mode 0700 and refused if group or others have any
 access; sockets are mode 0600. There is no network listener. Channel names are
 1 to 64 characters of ``[A-Za-z0-9_.-]`` starting with a letter, digit or ``_``.
 
-Bus load. Each frame is costed with :mod:`dadhil.busload` (worst-case bit
+Bus load. Each frame is costed with :mod:`dadhil.bus.busload` (worst-case bit
 stuffing, IFS included) at ``bitrate`` (default 1 Mbit/s) and, for CAN FD with
 bit-rate switch, ``data_bitrate``; :attr:`UnixCanBus.stats` and
 :meth:`UnixCanBus.bus_load` report the traffic this instance saw (counters are
@@ -82,7 +82,7 @@ import can
 from can.bus import BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig
 
-from dadhil.busload import frame_bits
+from dadhil.bus.busload import frame_bits
 from dadhil.errors import BusError
 
 __all__ = [
@@ -145,7 +145,7 @@ class UnixCanOperationError(can.CanOperationError, BusError):
 class UnixCanStats:
     """Traffic seen by one bus instance since it opened or since ``reset_stats()``.
 
-    ``bits_*`` are worst-case stuffed bits with the IFS (see :mod:`dadhil.busload`);
+    ``bits_*`` are worst-case stuffed bits with the IFS (see :mod:`dadhil.bus.busload`);
     ``busy_s`` is the bus time of every frame this instance sent or received from
     another instance, at the configured bit rates, so ``bus_load`` is the share of
     a real bus these frames would occupy.

@@ -1,7 +1,7 @@
 """The real-time controller loop: read -> update -> write on every encoder frame.
 
 This is the imperative shell around the pure controller of
-:mod:`dadhil.controller`. Each cycle is driven by one ENC_POS frame and does
+:mod:`dadhil.control.controller`. Each cycle is driven by one ENC_POS frame and does
 three things only: **read** (decode it with its E2E check), **update** (step the
 same controller object ``dadhil sim`` uses), **write** (hand both drive commands
 to the bus). Book-keeping (timestamps into preallocated arrays) is the only
@@ -51,7 +51,11 @@ from typing import Any
 import can
 import numpy as np
 
-from dadhil.codec import (
+from dadhil.config import Scenario
+from dadhil.control.controller import Controller, build_controller
+from dadhil.control.metrics import tracking_metrics
+from dadhil.errors import DadhilError
+from dadhil.protocol.codec import (
     Codec,
     ControllerState,
     CounterJumpError,
@@ -62,11 +66,7 @@ from dadhil.codec import (
     FrameError,
     Node,
 )
-from dadhil.config import Scenario
-from dadhil.controller import Controller, build_controller
-from dadhil.encoder import counts_to_rad
-from dadhil.errors import DadhilError
-from dadhil.metrics import tracking_metrics
+from dadhil.protocol.encoder import counts_to_rad
 
 log = logging.getLogger("dadhil.run")
 

@@ -78,7 +78,7 @@ class DelayedProgress:
 
 
 def _metrics_table(title: str, rows: Sequence[tuple[str, dict[str, Any]]]) -> Table:
-    from dadhil.report import METRIC_COLUMNS, fmt_metric
+    from dadhil.app.report import METRIC_COLUMNS, fmt_metric
 
     table = Table(title=title)
     table.add_column("design")
@@ -97,8 +97,8 @@ def _stdout_console() -> Console:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
-    from dadhil.report import plot_run, save_json
-    from dadhil.sim import simulate
+    from dadhil.app.report import plot_run, save_json
+    from dadhil.app.sim import simulate
 
     scenario = load_scenario(args.scenario)
     changes: dict[str, Any] = {}
@@ -134,7 +134,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from dadhil.report import run_compare
+    from dadhil.app.report import run_compare
 
     scenario = load_scenario(args.scenario)
     out = Path(args.out)
@@ -187,7 +187,7 @@ def _add_bus_args(p: argparse.ArgumentParser, required: bool) -> None:
 def _scenario_with_rate(name: str, rate: float | None) -> str:
     if rate is None:
         return name
-    from dadhil.hil import scenario_override
+    from dadhil.app.hil import scenario_override
 
     path = Path(tempfile.mkdtemp(prefix="dadhil-run-")) / "scenario.toml"
     path.write_text(scenario_override(name, rate, "realtime"))
@@ -207,7 +207,7 @@ def _load_with_rate(name: str, rate: float | None) -> Scenario:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dadhil.rtloop import LoopOptions, open_bus, run_controller
+    from dadhil.node.loop import LoopOptions, open_bus, run_controller
 
     _check_run_args(args)
     scenario = _load_with_rate(args.scenario, args.rate)
@@ -232,7 +232,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> int:
     """Write the JSON (also after a fault: nothing recorded is lost), print, exit code."""
-    from dadhil.report import save_json
+    from dadhil.app.report import save_json
 
     if args.json:
         save_json(Path(args.json), summary)
@@ -252,7 +252,7 @@ def _check_run_args(args: argparse.Namespace) -> None:
 
 
 def cmd_hil(args: argparse.Namespace) -> int:
-    from dadhil.hil import HilOptions, run_hil
+    from dadhil.app.hil import HilOptions, run_hil
     from firmware_sim.faults import parse_fault_option
 
     _check_run_args(args)

@@ -54,8 +54,8 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from dadhil.config import ControllerConfig, PlantConfig, ReferenceConfig, Scenario
-from dadhil.encoder import quantization_variance
 from dadhil.errors import DesignError
+from dadhil.protocol.encoder import quantization_variance
 
 Matrix = NDArray[Any]
 

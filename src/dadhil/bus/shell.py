@@ -1,0 +1,175 @@
+"""What every node process needs around its loop, written once for the controller and the emulator.
+
+* :func:`open_bus`: any python-can bus, or one :class:`~dadhil.errors.BusError`
+  naming the interface and channel;
+* :func:`add_bus_arguments` / :func:`bus_kwargs`: the bus options with
+  python-can's spelling (``-i/-c/-b``, ``--bus-kwargs KEY=VALUE ...`` as
+  ``python -m can.logger`` takes them);
+* :func:`add_host_arguments` / :func:`apply_realtime`: ``--rt-priority N``
+  (SCHED_FIFO) and ``--cpu N`` (affinity), applied where permitted;
+* :func:`install_stop_handlers`: SIGINT and SIGTERM turned into one call;
+* :func:`die_with_parent`, :func:`lower_timer_slack`: the two ``prctl`` calls;
+* :class:`OneLineParser`: argparse whose usage errors are one line, exit 2.
+
+No decisions of a node live here: only plumbing between a process and its host.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import os
+import signal
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn
+
+import can
+
+from dadhil.errors import BusError, ConfigError
+
+EXIT_OK = 0
+EXIT_FAULT = 1  # a run that ended in SAFE (or a bus failure)
+EXIT_USAGE = 2  # bad input: one line on stderr
+
+PR_SET_PDEATHSIG = 1  # prctl(2)
+PR_SET_TIMERSLACK = 29
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that reports a usage error as one line, ``prog: error: ...``, exit 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser, *, required: bool = False) -> None:
+    """``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--bus-kwargs`` (python-can's)."""
+    group = parser.add_argument_group("bus (python-can conventions)")
+    group.add_argument(
+        "-i", "--interface", required=required, help="python-can interface, e.g. unixcan, socketcan"
+    )
+    group.add_argument(
+        "-c", "--channel", required=required, help="channel, e.g. bench0 (unixcan), vcan0, can0"
+    )
+    group.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s")
+    group.add_argument(
+        "--bus-kwargs",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra keyword arguments of can.Bus, e.g. --bus-kwargs fd=True receive_own_messages=0",
+    )
+
+
+def add_host_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--rt-priority N`` and ``--cpu N``."""
+    group = parser.add_argument_group("host")
+    group.add_argument(
+        "--rt-priority",
+        type=int,
+        default=0,
+        metavar="N",
+        help="run with SCHED_FIFO priority N, 1-99 (needs the privilege; default 0: off)",
+    )
+    group.add_argument("--cpu", type=int, metavar="N", help="pin the process to CPU N")
+
+
+def check_host_arguments(args: argparse.Namespace) -> None:
+    """Range checks of :func:`add_host_arguments`' options (ConfigError naming the option)."""
+    if not 0 <= args.rt_priority <= 99:
+        raise ConfigError(f"--rt-priority {args.rt_priority}: expected 0 (off) to 99")
+    if args.cpu is not None and args.cpu < 0:
+        raise ConfigError(f"--cpu {args.cpu}: expected a CPU number >= 0")
+
+
+def bus_kwargs(items: Sequence[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings as can.Bus keyword arguments (values cast as python-can does)."""
+    kwargs: dict[str, Any] = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key.isidentifier():
+            raise ConfigError(f"--bus-kwargs {item!r}: expected KEY=VALUE")
+        kwargs[key] = can.util.cast_from_string(value)
+    return kwargs
+
+
+def open_bus(
+    interface: str | None, channel: str | None, bitrate: int | None = None, **kwargs: Any
+) -> can.BusABC:
+    """A python-can bus, or one :class:`BusError` naming the interface and channel.
+
+    ``interface`` None leaves the choice to python-can's own configuration
+    (``~/.canrc``, ``CAN_INTERFACE``); an error then says how to name one.
+    """
+    args: dict[str, Any] = dict(kwargs)
+    if bitrate:
+        args["bitrate"] = bitrate
+    try:
+        return can.Bus(interface=interface, channel=channel, **args)
+    except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
+        if interface is None and isinstance(exc, can.CanInterfaceNotImplementedError):
+            raise BusError(
+                "no CAN interface: give -i INTERFACE -c CHANNEL (e.g. -i unixcan -c bench0) "
+                "or configure one for python-can"
+            ) from None
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise BusError(f"cannot open the CAN bus -i {interface} -c {channel}: {reason}") from None
+
+
+def apply_realtime(priority: int, cpu: int | None) -> list[str]:
+    """SCHED_FIFO at ``priority`` (0: leave the policy) and affinity to ``cpu`` (None: leave it).
+
+    Returns a warning for each part that was not permitted; the process runs on.
+    """
+    warnings: list[str] = []
+    if priority > 0:
+        try:
+            prio = min(priority, os.sched_get_priority_max(os.SCHED_FIFO))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (OSError, AttributeError) as exc:
+            warnings.append(
+                f"--rt-priority {priority}: SCHED_FIFO not permitted ({exc}); normal priority"
+            )
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except (OSError, AttributeError) as exc:
+            warnings.append(f"--cpu {cpu}: CPU affinity not permitted ({exc})")
+    return warnings
+
+
+def install_stop_handlers(on_stop: Callable[[str], None]) -> Callable[[], None]:
+    """SIGINT and SIGTERM call ``on_stop(signal_name)``; returns a function restoring the old ones.
+
+    Outside the main thread (where Python allows no handlers) it installs nothing.
+    """
+    previous: dict[signal.Signals, Any] = {}
+
+    def handler(signum: int, _frame: Any) -> None:
+        on_stop(signal.Signals(signum).name)
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            previous[sig] = signal.signal(sig, handler)
+
+    def restore() -> None:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+    return restore
+
+
+def die_with_parent(sig: int = signal.SIGTERM) -> None:
+    """Ask Linux to send ``sig`` to this process when its parent dies (a ``preexec_fn``)."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(sig))
+
+
+def lower_timer_slack() -> None:
+    """Ask Linux for 1 ns timer slack (default 50 us): sleeps end closer to their deadline."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0)
