@@ -4,14 +4,18 @@
     python -m firmware_sim -i socketcan -c vcan0 --timing lockstep --duration 10
     python -m firmware_sim -i unixcan -c bench0 --fault drop:message=ENC_POS,probability=0.01
 
-The bus options follow python-can's conventions (``-i/--interface``,
-``-c/--channel``, ``-b/--bitrate``; left out, python-can's own configuration
-decides). ``--fault KIND:key=value,...`` takes the fields of a ``[[fault]]``
-table and adds to the scenario's faults. The emulator runs until SIGINT or
-SIGTERM, or for ``--duration`` seconds of plant time; then it prints a summary
-on stdout (and as JSON with ``--summary-json``), leaves the bus (a unixcan
-socket is removed) and exits 0. A bad option, scenario, fault or bus ends as
-one line on stderr and exit status 2.
+The bus and host options are the controller's, from :mod:`dadhil.bus.shell`:
+python-can's ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``,
+``--bus-kwargs KEY=VALUE ...`` (left out, python-can's own configuration
+decides), ``--rt-priority N`` and ``--cpu N`` (applied in realtime timing
+only, with a warning where not permitted). ``--fault KIND:key=value,...``
+takes the fields of a ``[[fault]]`` table and adds to the scenario's faults.
+The emulator runs until SIGINT or SIGTERM, or for ``--duration`` seconds of
+plant time; then it prints a summary on stdout (and writes it as JSON with
+``--json PATH``: :meth:`~firmware_sim.summary.EmulatorSummary.to_dict`),
+leaves the bus (a unixcan socket is removed) and exits 0. A bad option,
+scenario, fault or bus ends as one line on stderr and exit status 2; a bus
+that fails during the run, exit status 1.
 
 :func:`main` and :func:`build_parser` are reusable (``dadhil emulate``
 delegates to them).
@@ -30,52 +34,43 @@ import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import can
 
+from dadhil.bus.shell import (
+    EXIT_FAULT,
+    EXIT_OK,
+    EXIT_USAGE,
+    OneLineParser,
+    add_bus_arguments,
+    add_host_arguments,
+    apply_realtime,
+    bus_kwargs,
+    check_host_arguments,
+    install_stop_handlers,
+    open_bus,
+)
 from dadhil.config import FaultConfig, Scenario, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 from dadhil.protocol.codec import Codec
-from firmware_sim.emulator import (
-    RELEASE_MODES,
-    Emulator,
-    format_summary,
-    install_signal_handlers,
-)
+from firmware_sim.emulator import RELEASE_MODES, Emulator
 from firmware_sim.faults import parse_fault_option, validate_faults
+from firmware_sim.summary import format_summary
 
-EXIT_USAGE = 2
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 
 log = logging.getLogger("firmware_sim")
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with a one-line error (``prog: error: ...``) and exit status 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     """The argument parser of the emulator (``prog`` names it in messages and help)."""
-    parser = _Parser(
+    parser = OneLineParser(
         prog=prog or "python -m firmware_sim",
         description="Firmware emulator: the ENC, DRV1 and DRV2 nodes and the backlash plant "
         "on a CAN bus, speaking the dadhil DBC.",
     )
-    bus = parser.add_argument_group("bus (python-can conventions)")
-    bus.add_argument("-i", "--interface", help="python-can interface, e.g. unixcan, socketcan")
-    bus.add_argument("-c", "--channel", help="channel, e.g. bench0 (unixcan), vcan0, can0")
-    bus.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s")
-    bus.add_argument(
-        "--bus-kwarg",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="extra keyword argument of can.Bus (repeatable)",
-    )
+    add_bus_arguments(parser)
     run = parser.add_argument_group("run")
     run.add_argument("--scenario", default="paper", help="packaged scenario name or TOML file")
     run.add_argument("--dbc", help="CAN database (default: the packaged dadhil.dbc)")
@@ -120,16 +115,10 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         metavar="US",
         help="realtime: busy-wait this long before each encoder deadline (default 150)",
     )
-    run.add_argument(
-        "--rt-priority",
-        type=int,
-        default=0,
-        metavar="N",
-        help="realtime: run with SCHED_FIFO priority N (needs the privilege; 0: off)",
-    )
+    add_host_arguments(parser)  # applied in realtime timing only
     out = parser.add_argument_group("output")
     out.add_argument("--log-level", choices=LOG_LEVELS, default="INFO", type=str.upper)
-    out.add_argument("--summary-json", type=Path, metavar="PATH", help="write the summary here")
+    out.add_argument("--json", type=Path, metavar="PATH", help="write the summary here as JSON")
     return parser
 
 
@@ -170,51 +159,21 @@ def _check_numbers(args: argparse.Namespace, scenario: Scenario) -> None:
         )
 
 
-def _open_bus(args: argparse.Namespace) -> can.BusABC:
-    kwargs: dict[str, Any] = {}
-    for item in args.bus_kwarg:
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            raise ConfigError(f"--bus-kwarg {item!r}: expected KEY=VALUE")
-        kwargs[key] = can.util.cast_from_string(value)
-    if args.bitrate is not None:
-        kwargs["bitrate"] = args.bitrate
-    where = f"-i {args.interface} -c {args.channel}"
-    try:
-        return can.Bus(interface=args.interface, channel=args.channel, **kwargs)
-    except (can.CanError, OSError, ValueError, TypeError, ImportError) as exc:
-        if args.interface is None and isinstance(exc, can.CanInterfaceNotImplementedError):
-            raise ConfigError(
-                "no CAN interface: give -i INTERFACE -c CHANNEL (e.g. -i unixcan -c bench0) "
-                "or configure one for python-can"
-            ) from None
-        reason = " ".join(str(exc).split()) or type(exc).__name__
-        raise ConfigError(f"cannot open the CAN bus ({where}): {reason}") from None
-
-
-def _set_rt_priority(priority: int) -> None:
-    if priority <= 0:
-        return
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError) as exc:
-        log.warning("--rt-priority %d not applied: %s", priority, exc)
-
-
 def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
     """Run the emulator; return the exit status (0 done, 2 bad input, 1 bus failure)."""
     parser = build_parser(prog)
     args = parser.parse_args(argv)
     _configure_logging(args.log_level)
     try:
+        check_host_arguments(args)
         codec = Codec.load(args.dbc)
         scenario = _scenario(args, codec)
         _check_numbers(args, scenario)
-        bus = _open_bus(args)
+        bus = open_bus(args.interface, args.channel, args.bitrate, **bus_kwargs(args.bus_kwargs))
     except DadhilError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    status = 0
+    status = EXIT_OK
     wake_r = wake_w = -1
     restore = None
     try:
@@ -235,10 +194,11 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
             wake_fd=wake_r,
         )
         if main_thread:
-            restore = install_signal_handlers(emulator)
+            restore = install_stop_handlers(emulator.stop)
             signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
         if scenario.emulator.timing == "realtime":
-            _set_rt_priority(args.rt_priority)
+            for warning in apply_realtime(args.rt_priority, args.cpu):
+                log.warning("%s", warning)
         log.info("on %s: %s", bus.channel_info, scenario.description or scenario.name)
         try:
             summary = emulator.run()
@@ -246,14 +206,14 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
             log.error("bus failure: %s", exc)
             emulator.stop("bus failure")
             summary = emulator.summary()
-            status = 1
+            status = EXIT_FAULT
         print(format_summary(summary), flush=True)
-        if args.summary_json is not None:
+        if args.json is not None:
             try:
-                args.summary_json.write_text(json.dumps(summary, indent=2) + "\n")
+                args.json.write_text(json.dumps(summary.to_dict(), indent=2) + "\n")
             except OSError as exc:
                 print(
-                    f"{parser.prog}: error: cannot write {args.summary_json}: {exc.strerror}",
+                    f"{parser.prog}: error: cannot write {args.json}: {exc.strerror}",
                     file=sys.stderr,
                 )
                 status = EXIT_USAGE

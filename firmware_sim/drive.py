@@ -9,7 +9,7 @@ What it is for
     and applies :attr:`DriveFirmware.output` to the truth plant, where the
     torque clamp, the slew limit and the current-loop lag live.
 
-Behaviour (DESIGN.md section 3, DBC comments of DRVx_STATUS)
+Behaviour (docs/design.md §4.6, DBC comments of DRVx_STATUS)
     * ``BOOT`` for ``boot_delay_s`` after power-up (t = 0), then ``IDLE``;
       commands are ignored while booting. A fault raised during boot (ESTOP,
       injected) is latched and the drive leaves boot into ``FAULT``.

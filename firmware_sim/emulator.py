@@ -15,6 +15,11 @@ Structure (functional core, imperative shell)
     with no clock and no bus: it takes frames (``receive``) and gives frames
     (``boundary``, ``advance_to``, ``step_period``). :class:`Emulator` is the
     shell: it owns the bus and the clock and runs one of two timing modes.
+    What a run reports is typed in :mod:`firmware_sim.summary` (the rig's
+    :class:`~firmware_sim.summary.RigCounts` inside the shell's
+    :class:`~firmware_sim.summary.EmulatorSummary`); the process plumbing
+    (signals, priority, timer slack, bus opening) is :mod:`dadhil.bus.shell`'s,
+    shared with the controller node.
 
 Time
     *Plant time* ``t`` starts at 0 with the first ENC_POS frame; boot, the
@@ -51,7 +56,7 @@ Realtime mode
     drift; a send more than a threshold after its deadline counts as late; a
     period the loop missed entirely is skipped and counted, never sent in a
     burst). Between deadlines the loop sleeps in ``select()`` on the bus
-    (timer slack lowered to 1 us on Linux) until ``spin_s`` before the next
+    (timer slack lowered to 1 ns on Linux) until ``spin_s`` before the next
     deadline, then polls the bus in a busy loop and sends on time: the hybrid
     wait trades CPU (``spin_s / period``) for jitter. A received frame is
     applied at its arrival time to the sub-step: the plant is integrated with
@@ -107,7 +112,6 @@ Limits
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import gc
 import heapq
 import logging
@@ -116,7 +120,6 @@ import os
 import queue
 import resource
 import select
-import signal
 import threading
 import time
 from array import array
@@ -128,6 +131,8 @@ from typing import Any
 import can
 import numpy as np
 
+from dadhil.bus.shell import lower_timer_slack
+from dadhil.bus.timing import summary_us
 from dadhil.config import Scenario
 from dadhil.protocol.codec import (
     Codec,
@@ -149,16 +154,25 @@ from firmware_sim.plant import (
     initial_state,
     plant_params,
 )
+from firmware_sim.summary import (
+    DriveReport,
+    EmulatorSummary,
+    LagStats,
+    RealtimeReport,
+    Rejections,
+    RigCounts,
+    TransitionRecord,
+    WatchdogTrips,
+)
 
 __all__ = [
     "RELEASE_MODES",
     "VELOCITY_WINDOW_S",
     "Emulator",
+    "EmulatorSummary",
     "Outgoing",
     "Rig",
     "default_preload",
-    "format_summary",
-    "install_signal_handlers",
     "load_torque",
 ]
 
@@ -246,7 +260,7 @@ class Rig:
         timing = DriveTiming(em.boot_delay_s, em.command_watchdog_s, em.heartbeat_watchdog_s)
         self.drives = (DriveFirmware("DRV1", timing), DriveFirmware("DRV2", timing))
         self.receiver = codec.receiver(
-            messages=EMULATOR_RECEIVES, max_counter_jump=em.max_counter_jump
+            messages=EMULATOR_RECEIVES, max_counter_jump=scenario.protocol.max_counter_jump
         )
         self._rx_ids = {codec.frame_id(name): name for name in EMULATOR_RECEIVES}
         self._pair_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
@@ -584,58 +598,38 @@ class Rig:
 
     # ------------------------------------------------------------ reporting
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self) -> RigCounts:
         """Counts of the run so far (frames, rejections, trips, faults, transitions)."""
         stats = self.receiver.stats
-        received = {name: s.accepted for name, s in stats.per_message.items()}
         rejected = {
-            name: {
-                "dlc": s.dlc,
-                "crc": s.crc,
-                "stale": s.stale,
-                "counter_jump": s.counter_jump,
-            }
+            name: Rejections(s.dlc, s.crc, s.stale, s.counter_jump)
             for name, s in stats.per_message.items()
         }
-        trips = {d.name: dict(d.trips) for d in self.drives}
-        return {
-            "plant_time_s": self.t,
-            "released_at_s": None if self.j_release is None else self.j_release * self.dt,
-            "sent": dict(self.sent),
-            "received": received,
-            "rejected": rejected,
-            "rejected_by_reason": {
-                "dlc": stats.dlc,
-                "crc": stats.crc,
-                "stale": stats.stale,
-                "counter_jump": stats.counter_jump,
+        return RigCounts(
+            plant_time_s=self.t,
+            released_at_s=None if self.j_release is None else self.j_release * self.dt,
+            sent=dict(self.sent),
+            received={name: s.accepted for name, s in stats.per_message.items()},
+            rejected=rejected,
+            rejected_by_reason=Rejections(stats.dlc, stats.crc, stats.stale, stats.counter_jump),
+            ignored_frames=self.ignored,
+            watchdog_trips={
+                d.name: WatchdogTrips(d.trips.get("TIMEOUT", 0), d.trips.get("HEARTBEAT", 0))
+                for d in self.drives
             },
-            "ignored_frames": self.ignored,
-            "watchdog_trips": {
-                name: {"TIMEOUT": t.get("TIMEOUT", 0), "HEARTBEAT": t.get("HEARTBEAT", 0)}
-                for name, t in trips.items()
-            },
-            "fault_trips": trips,
-            "drives": {
-                d.name: {"state": d.state.name, "faults": int(d.faults)} for d in self.drives
-            },
-            "faults_injected": {k: dict(v) for k, v in self.plan.counts.items()},
-            "transitions": [
-                {
-                    "t": tr.t,
-                    "drive": tr.drive,
-                    "from": tr.old.name,
-                    "to": tr.new.name,
-                    "faults": int(tr.faults),
-                    "cause": tr.cause,
-                    "since_s": tr.since_s,
-                }
+            fault_trips={d.name: dict(d.trips) for d in self.drives},
+            drives={d.name: DriveReport(d.state, int(d.faults)) for d in self.drives},
+            faults_injected={k: dict(v) for k, v in self.plan.counts.items()},
+            transitions=tuple(
+                TransitionRecord(
+                    tr.t, tr.drive, tr.old, tr.new, int(tr.faults), tr.cause, tr.since_s
+                )
                 for tr in self.transitions
-            ],
-            "backlash_half_gap_rad": float(self.p[P.ALPHA]),
+            ),
+            backlash_half_gap_rad=float(self.p[P.ALPHA]),
             # Truth-plant counts a controller cannot see: times each mesh entered its gap.
-            "gap_crossings_per_mesh": [int(self.x[S.CROSS1]), int(self.x[S.CROSS2])],
-        }
+            gap_crossings_per_mesh=(int(self.x[S.CROSS1]), int(self.x[S.CROSS2])),
+        )
 
 
 def _enum_name(enum_cls: Any, value: int) -> str:
@@ -646,13 +640,6 @@ def _enum_name(enum_cls: Any, value: int) -> str:
 
 
 # ---------------------------------------------------------------- the shell
-
-
-def _lower_timer_slack() -> None:
-    """Ask Linux for 1 ns timer slack (default 50 us): sleeps end closer to their deadline."""
-    with contextlib.suppress(Exception):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK
 
 
 class _FrameSource:
@@ -724,18 +711,6 @@ class _FrameSource:
 
     def close(self) -> None:
         self._closed = True
-
-
-def _percentiles_us(values: array[float]) -> dict[str, float | None]:
-    if not len(values):
-        return {"p50_us": None, "p99_us": None, "max_us": None, "mean_us": None}
-    data = np.frombuffer(values, dtype=np.float64) * 1e6
-    return {
-        "p50_us": float(np.percentile(data, 50)),
-        "p99_us": float(np.percentile(data, 99)),
-        "max_us": float(data.max()),
-        "mean_us": float(data.mean()),
-    }
 
 
 class Emulator:
@@ -844,7 +819,7 @@ class Emulator:
 
     # ------------------------------------------------------------ runs
 
-    def run(self) -> dict[str, Any]:
+    def run(self) -> EmulatorSummary:
         """Run until the duration is reached or :meth:`stop` is called; return the summary."""
         warm = self.rig.x.copy()
         advance(warm, self.rig.p, 0.0, 0.0, 0.0, 1)  # compile or load numba's cache now
@@ -918,7 +893,7 @@ class Emulator:
         finish = min(60e-6, spin)
         lags = self.lags
         monotonic = time.monotonic
-        _lower_timer_slack()
+        lower_timer_slack()
         gc.collect()
         gc.freeze()
         t0 = monotonic() + 0.002
@@ -1004,90 +979,34 @@ class Emulator:
 
     # ------------------------------------------------------------ summary
 
-    def summary(self) -> dict[str, Any]:
-        out: dict[str, Any] = {
-            "scenario": self.scenario.name,
-            "timing": self.timing,
-            "seed": self.scenario.seed,
-            "stop_reason": self.stop_reason or "stopped",
-            "period_s": self.rig.period,
-            "plant_step_s": self.rig.dt,
-        }
-        out.update(self.rig.summary())
-        out["send_errors"] = dict(self.send_errors)
-        out["wall_s"] = self.wall_s
-        out["cpu_s"] = self.cpu_s
-        out["cpu_fraction"] = self.cpu_s / self.wall_s if self.wall_s > 0 else None
+    def summary(self) -> EmulatorSummary:
+        """The run so far: the rig's counts and the shell's timing."""
+        realtime = None
         if self.timing == "realtime":
-            out["realtime"] = {
-                "epoch_t0": self.epoch_t0,
-                "lag": _percentiles_us(self.lags),
-                "late_sends": self.late_sends,
-                "late_threshold_us": self.late_threshold_s * 1e6,
-                "skipped_periods": self.skipped_periods,
-                "spin_us": self.spin_s * 1e6,
-            }
-        return out
+            realtime = RealtimeReport(
+                epoch_t0=self.epoch_t0,
+                lag=LagStats(**summary_us(self.lags)),
+                late_sends=self.late_sends,
+                late_threshold_us=self.late_threshold_s * 1e6,
+                skipped_periods=self.skipped_periods,
+                spin_us=self.spin_s * 1e6,
+            )
+        return EmulatorSummary(
+            scenario=self.scenario.name,
+            timing=self.timing,
+            seed=self.scenario.seed,
+            stop_reason=self.stop_reason or "stopped",
+            period_s=self.rig.period,
+            plant_step_s=self.rig.dt,
+            rig=self.rig.summary(),
+            send_errors=dict(self.send_errors),
+            wall_s=self.wall_s,
+            cpu_s=self.cpu_s,
+            cpu_fraction=self.cpu_s / self.wall_s if self.wall_s > 0 else None,
+            realtime=realtime,
+        )
 
 
 def _cpu_seconds() -> float:
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
-
-
-def format_summary(summary: dict[str, Any]) -> str:
-    """The final summary as a few human lines."""
-    lines = [
-        f"firmware_sim summary: {summary['timing']} run of {summary['scenario']}, "
-        f"plant time {summary['plant_time_s']:.3f} s, wall {summary['wall_s']:.3f} s, "
-        f"stopped: {summary['stop_reason']}"
-    ]
-    sent = ", ".join(f"{k} {v}" for k, v in summary["sent"].items())
-    lines.append(f"  sent: {sent}")
-    received = ", ".join(f"{k} {v}" for k, v in summary["received"].items())
-    lines.append(f"  received (valid): {received}")
-    reasons = summary["rejected_by_reason"]
-    rejected = ", ".join(f"{k} {v}" for k, v in reasons.items())
-    lines.append(f"  rejected: {rejected}; ignored frames {summary['ignored_frames']}")
-    trips = "; ".join(
-        f"{name} " + ", ".join(f"{k} {v}" for k, v in t.items())
-        for name, t in summary["watchdog_trips"].items()
-    )
-    lines.append(f"  watchdog trips: {trips}")
-    if summary["faults_injected"]:
-        done = "; ".join(
-            f"{kind} " + ", ".join(f"{k} {v}" for k, v in per.items())
-            for kind, per in summary["faults_injected"].items()
-        )
-        lines.append(f"  faults injected: {done}")
-    if summary["send_errors"]:
-        lines.append(f"  send errors: {summary['send_errors']}")
-    rt = summary.get("realtime")
-    if rt:
-        lag = rt["lag"]
-        if lag["p50_us"] is not None:
-            lines.append(
-                f"  lag behind deadlines: p50 {lag['p50_us']:.0f} us, p99 {lag['p99_us']:.0f} us, "
-                f"max {lag['max_us']:.0f} us; late sends {rt['late_sends']} "
-                f"(> {rt['late_threshold_us']:.0f} us), skipped periods {rt['skipped_periods']}"
-            )
-    if summary.get("cpu_fraction") is not None:
-        lines.append(f"  cpu: {summary['cpu_s']:.3f} s ({100 * summary['cpu_fraction']:.1f} %)")
-    return "\n".join(lines)
-
-
-def install_signal_handlers(emulator: Emulator) -> Callable[[], None]:
-    """SIGINT / SIGTERM stop the emulator cleanly; returns a function that restores them."""
-    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-    def handler(signum: int, frame: Any) -> None:
-        emulator.stop(signal.Signals(signum).name)
-
-    for sig in previous:
-        signal.signal(sig, handler)
-
-    def restore() -> None:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-
-    return restore

@@ -46,6 +46,7 @@ import numpy as np
 
 from dadhil.config import load_scenario
 from dadhil.protocol.codec import Codec, DriveMode
+from firmware_sim.summary import EmulatorSummary
 
 CHANNEL = "bench"
 
@@ -135,11 +136,13 @@ def run_once(args: argparse.Namespace, spin_us: float, period: float, codec: Cod
         str(spin_us),
         "--log-level",
         "WARNING",
-        "--summary-json",
+        "--json",
         str(summary_path),
     ]
     if args.rt_priority:
         cmd += ["--rt-priority", str(args.rt_priority)]
+    if args.cpu is not None:
+        cmd += ["--cpu", str(args.cpu)]
     bus = can.Bus(interface="unixcan", channel=CHANNEL, base_dir=base)
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     listener = Listener(bus, codec, args.client)
@@ -156,7 +159,7 @@ def run_once(args: argparse.Namespace, spin_us: float, period: float, codec: Cod
         _, err = proc.communicate(timeout=30)
         if proc.returncode != 0:
             raise RuntimeError(f"emulator exit {proc.returncode}: {err.decode()[-500:]}")
-        emulator = json.loads(summary_path.read_text())
+        emulator = EmulatorSummary.from_dict(json.loads(summary_path.read_text()))
     finally:
         listener.stop = True
         listener.thread.join(2)
@@ -168,13 +171,15 @@ def run_once(args: argparse.Namespace, spin_us: float, period: float, codec: Cod
     result = {"spin_us": spin_us, "client": args.client}
     result.update(jitter_stats(listener.stamps, listener.counters, period))
     result["cpu_fraction"] = (ticks1 - ticks0) / os.sysconf("SC_CLK_TCK") / (wall1 - wall0)
-    rt = emulator["realtime"]
-    result["emulator_lag_p50_us"] = rt["lag"]["p50_us"]
-    result["emulator_lag_p99_us"] = rt["lag"]["p99_us"]
-    result["emulator_lag_max_us"] = rt["lag"]["max_us"]
-    result["emulator_late_sends"] = rt["late_sends"]
-    result["emulator_skipped_periods"] = rt["skipped_periods"]
-    result["emulator_send_errors"] = sum(emulator["send_errors"].values())
+    rt = emulator.realtime
+    if rt is None:
+        raise RuntimeError("the emulator's summary has no realtime part")
+    result["emulator_lag_p50_us"] = rt.lag.p50_us
+    result["emulator_lag_p99_us"] = rt.lag.p99_us
+    result["emulator_lag_max_us"] = rt.lag.max_us
+    result["emulator_late_sends"] = rt.late_sends
+    result["emulator_skipped_periods"] = rt.skipped_periods
+    result["emulator_send_errors"] = sum(emulator.send_errors.values())
     return result
 
 
@@ -187,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         "--spin-us", type=float, nargs="+", default=[150.0], help="hybrid-wait spin margins"
     )
     parser.add_argument("--client", action="store_true", help="answer ENC_POS with commands")
-    parser.add_argument("--rt-priority", type=int, default=0)
+    parser.add_argument("--rt-priority", type=int, default=0, help="the emulator's --rt-priority")
+    parser.add_argument("--cpu", type=int, help="the emulator's --cpu")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
     codec = Codec.load()

@@ -50,18 +50,17 @@ def hil(
     duration: float | None,
     rate: float | None,
     timeout_ms: float | None,
-    busy_poll_us: float | None = None,
+    spin_us: float | None = None,
 ) -> dict[str, Any]:
     opts = HilOptions(
-        scenario=scenario,
+        scenario=load_scenario(scenario).with_loop(rate_hz=rate),
         duration_s=duration,
-        rate_hz=rate,
         encoder_timeout_ms=timeout_ms,
-        busy_poll_us=busy_poll_us,
+        bus_kwargs={} if spin_us is None else {"busy_poll_us": spin_us},
     )
-    res = run_hil(opts)
-    out = {k: res.summary.get(k) for k in (*TIMING_KEYS, *TRACK_KEYS, "cause")}
-    emu = res.summary.get("emulator") or {}
+    summary = run_hil(opts).summary.to_dict()
+    out = {k: summary.get(k) for k in (*TIMING_KEYS, *TRACK_KEYS, "cause")}
+    emu = summary.get("emulator") or {}
     out["emulator"] = {k: v for k, v in emu.items() if not isinstance(v, dict | list)}
     return out
 
@@ -84,7 +83,7 @@ def main() -> int:
     result: dict[str, Any] = {}
     print(f"1) {args.long_s:g} s at 1 kHz ...", flush=True)
     result["long_1khz"] = hil(args.scenario, args.long_s, 1000.0, tmo)
-    print(f"1b) {args.long_s:g} s at 1 kHz, controller spinning in recv (busy_poll_us 990) ...")
+    print(f"1b) {args.long_s:g} s at 1 kHz, controller spinning in recv (--spin-us 990) ...")
     result["long_1khz_spin"] = hil(args.scenario, args.long_s, 1000.0, tmo, 990.0)
     print("2) tracking at the scenario's rate, beside the offline simulation ...", flush=True)
     run = hil(args.scenario, None, None, tmo)

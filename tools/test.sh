@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up the development environment (if needed) and run every check: lint, format,
-# types, tests. This is the README's test command and what .ci/run runs.
+# types, import layers (docs/design.md §1), tests. This is the README's test command and
+# what .ci/run runs.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
@@ -10,4 +11,5 @@ fi
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
 .venv/bin/mypy
+.venv/bin/lint-imports
 .venv/bin/pytest -q "$@"

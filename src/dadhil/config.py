@@ -18,6 +18,7 @@ motor-side unless the key says ``load``; angles are load-side.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -54,7 +55,7 @@ def _nonneg(default: float) -> Any:
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """Truth plant, load side, SI (DESIGN.md section 2).
+    """Truth plant, load side, SI (docs/design.md §2).
 
     The pendulum's inertia about the pivot is ``load_inertia_kg_m2 +
     mass_kg * com_distance_m**2`` (gear, shaft and rod, plus the bob as a point
@@ -125,7 +126,7 @@ class DisturbanceEvent:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Design choices of the controller (DESIGN.md section 1).
+    """Design choices of the controller (docs/design.md §3).
 
     Poles are continuous-time (rad/s) and are mapped to z = exp(p T) at the
     loop rate. ``regulator_poles`` places the two poles of the pendulum state;
@@ -155,13 +156,26 @@ class ControllerConfig:
 
 @dataclass(frozen=True)
 class EmulatorConfig:
-    """Drive firmware behaviour the emulator plays (DESIGN.md section 3)."""
+    """Drive firmware behaviour the emulator plays (docs/design.md §4.6)."""
 
     boot_delay_s: float = _num(0.2, 0.0, 10.0)
     command_watchdog_s: float = _num(0.05, 0.001, 10.0)
     heartbeat_watchdog_s: float = _num(0.35, 0.01, 60.0)
-    max_counter_jump: int = field(default=3, metadata=_rng(1, 14))
     timing: str = field(default="realtime", metadata=_choices("realtime", "lockstep"))
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """E2E rules every receiving node applies (docs/design.md §4.3).
+
+    A counter step of 2 to ``max_counter_jump`` means frames were lost and is
+    accepted; a larger one is rejected. ``e2e_burst`` rejected frames within
+    ``e2e_window_s`` are a protocol failure of the bus: the node goes SAFE.
+    """
+
+    max_counter_jump: int = field(default=3, metadata=_rng(1, 14))
+    e2e_burst: int = field(default=5, metadata=_rng(1, 1000))
+    e2e_window_s: float = _num(0.1, 0.001, 10.0)
 
 
 FAULT_KINDS = (
@@ -219,6 +233,7 @@ class Scenario:
     best: dict[str, Any]
     source: str
     emulator: EmulatorConfig = EmulatorConfig()
+    protocol: ProtocolConfig = ProtocolConfig()
     faults: tuple[FaultConfig, ...] = ()
 
     def with_controller(self, **changes: Any) -> Scenario:
@@ -226,6 +241,29 @@ class Scenario:
         merged = {**_as_table(self.controller), **changes}
         ctrl = _build(ControllerConfig, merged, self.source, "controller")
         return dataclasses.replace(self, controller=ctrl)
+
+    def with_loop(self, *, rate_hz: float | None = None) -> Scenario:
+        """A copy at another loop rate (validated like a file; None: unchanged).
+
+        The command delay is kept unless it is longer than the new period, which
+        it then becomes (the delay-aware design supports at most one period).
+        """
+        if rate_hz is None:
+            return self
+        changes: dict[str, Any] = {"rate_hz": rate_hz}
+        if isinstance(rate_hz, int | float) and not isinstance(rate_hz, bool) and rate_hz > 0:
+            changes["command_delay_s"] = min(self.loop.command_delay_s, 1.0 / rate_hz)
+        loop = _build(LoopConfig, {**_as_table(self.loop), **changes}, self.source, "loop")
+        scenario = dataclasses.replace(self, loop=loop)
+        _check_consistency(scenario)
+        return scenario
+
+    def with_emulator(self, **changes: Any) -> Scenario:
+        """A copy with ``[emulator]`` fields replaced (validated like a file)."""
+        merged = {**_as_table(self.emulator), **changes}
+        return dataclasses.replace(
+            self, emulator=_build(EmulatorConfig, merged, self.source, "emulator")
+        )
 
     @property
     def period_s(self) -> float:
@@ -254,6 +292,7 @@ _SECTIONS: dict[str, type] = {
     "reference": ReferenceConfig,
     "controller": ControllerConfig,
     "emulator": EmulatorConfig,
+    "protocol": ProtocolConfig,
 }
 _TOP_KEYS = {"name", "description", "duration_s", "seed", "base", "disturbance", "best", "fault"}
 
@@ -266,22 +305,22 @@ def _check_value(cls: type, f: dataclasses.Field[Any], hint: Any, value: Any, wh
     key = f"{where}.{f.name}"
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{key} = {value!r}: expected a number")
+            raise ConfigError("expected a number", key=key, value=value)
         value = float(value)
         if not math.isfinite(value):
-            raise ConfigError(f"{key} = {value!r}: must be finite")
+            raise ConfigError("must be finite", key=key, value=value)
     elif hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key} = {value!r}: expected an integer")
+            raise ConfigError("expected an integer", key=key, value=value)
     elif hint is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key} = {value!r}: expected a string")
+            raise ConfigError("expected a string", key=key, value=value)
     elif hint == tuple[float, ...]:
         if not isinstance(value, list | tuple) or not all(
             isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
             for v in value
         ):
-            raise ConfigError(f"{key} = {value!r}: expected a list of numbers")
+            raise ConfigError("expected a list of numbers", key=key, value=value)
         value = tuple(float(v) for v in value)
     rng = f.metadata.get("range")
     if rng is not None:
@@ -291,11 +330,11 @@ def _check_value(cls: type, f: dataclasses.Field[Any], hint: Any, value: Any, wh
             left = "(" if lo_open else "["
             right = ")" if hi_open else "]"
             raise ConfigError(
-                f"{key} = {value!r}: out of range, allowed {left}{lo:g}, {hi:g}{right}"
+                f"out of range, allowed {left}{lo:g}, {hi:g}{right}", key=key, value=value
             )
     choices = f.metadata.get("choices")
     if choices is not None and value not in choices:
-        raise ConfigError(f"{key} = {value!r}: must be one of {', '.join(choices)}")
+        raise ConfigError(f"must be one of {', '.join(choices)}", key=key, value=value)
     return value
 
 
@@ -314,7 +353,7 @@ def _build(cls: type, table: Any, source: str, where: str) -> Any:
         try:
             values[name] = _check_value(cls, fields[name], hints[name], value, where)
         except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+            raise exc.at(source) from None
     return cls(**values)
 
 
@@ -464,3 +503,40 @@ def _check_consistency(s: Scenario) -> None:
             f"{s.source}: loop.command_delay_s = {s.loop.command_delay_s:g}: at most one "
             f"control period ({period:g} s) is supported by the delay-aware design"
         )
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)  # repr round-trips floats exactly; TOML reads 1e-05
+    if isinstance(value, str):
+        return json.dumps(value)  # a TOML basic string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML form for {value!r}")
+
+
+def dump_scenario(scenario: Scenario) -> str:
+    """The scenario as a self-contained TOML file: ``load_scenario`` of it gives it back.
+
+    Every key is written (no ``base``), floats exactly, so a run can be
+    reproduced from the file alone (another process, another day).
+    """
+    lines = [
+        f"name = {_toml_value(scenario.name)}",
+        f"description = {_toml_value(scenario.description)}",
+        f"duration_s = {_toml_value(scenario.duration_s)}",
+        f"seed = {_toml_value(scenario.seed)}",
+    ]
+    for key in _SECTIONS:
+        lines += ["", f"[{key}]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in _as_table(getattr(scenario, key)).items()]
+    if scenario.best:
+        lines += ["", "[best]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in scenario.best.items()]
+    for name, items in (("disturbance", scenario.disturbances), ("fault", scenario.faults)):
+        for item in items:
+            lines += ["", f"[[{name}]]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in _as_table(item).items()]
+    return "\n".join(lines) + "\n"

@@ -93,7 +93,7 @@ def test_bad_scenario_value_is_one_line(tmp_path):
     ("args", "needle"),
     [
         (("hil", "--duration", "-1"), "--duration -1"),
-        (("hil", "--rate", "5"), "--rate = 5.0: out of range"),
+        (("hil", "--rate", "5"), "--rate 5.0: out of range"),
         (("hil", "--fault", "bogus:x=1"), "unknown kind 'bogus'"),
         (("hil", "-i", "unixcan"), "give both -i and -c"),
         (("run", "-i", "nosuchif", "-c", "x"), "cannot open CAN bus -i nosuchif -c x"),

@@ -28,6 +28,7 @@ import can
 import pytest
 
 from dadhil.protocol.codec import Codec, CrcError, DriveFault, DriveMode, DriveState
+from firmware_sim.summary import EmulatorSummary
 
 pytestmark = pytest.mark.integration
 
@@ -125,7 +126,8 @@ class Emulator:
     returncode: int | None = None
     stdout: str = ""
     stderr: str = ""
-    summary: dict[str, Any] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)  # the --json object, as written
+    typed: EmulatorSummary | None = None  # the same, read back as the HIL parent does
 
     def finish(self, sig: int | None = signal.SIGTERM, timeout: float = 30.0) -> Emulator:
         if sig is not None and self.proc.poll() is None:
@@ -134,6 +136,8 @@ class Emulator:
         self.returncode = self.proc.returncode
         if self.summary_path.exists():
             self.summary = json.loads(self.summary_path.read_text())
+            self.typed = EmulatorSummary.from_dict(self.summary)
+            assert self.typed.to_dict() == self.summary  # nothing lost on the way back
         return self
 
 
@@ -149,7 +153,7 @@ def start(base: str, channel: str, *args: str) -> Emulator:
     summary = Path(base) / f"{channel}-summary.json"
     env = {**os.environ, "DADHIL_UNIXCAN_DIR": base}
     cmd = [sys.executable, "-m", "firmware_sim", "-i", "unixcan", "-c", channel]
-    cmd += ["--summary-json", str(summary), *args]
+    cmd += ["--json", str(summary), *args]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     return Emulator(proc, summary)
 
@@ -193,6 +197,7 @@ def statuses(client: Client, name: str) -> list[tuple[int, dict[str, Any]]]:
 def assert_clean_exit(emulator: Emulator, base: str, channel: str) -> None:
     assert emulator.returncode == 0, emulator.stderr
     assert "firmware_sim summary" in emulator.stdout
+    assert emulator.typed is not None, "no --json summary"
     assert not list((Path(base) / channel).glob("*.sock")), "the unixcan socket was not removed"
 
 

@@ -16,7 +16,7 @@ from dadhil.bus.busload import (
 
 
 def test_standard_8_byte_frame_is_111_bits_and_135_worst_case() -> None:
-    # DESIGN.md section 3: ~111 bits, up to ~135 with stuffing (IFS included)
+    # docs/design.md §4.2: ~111 bits, up to ~135 with stuffing (IFS included)
     assert classic_frame_bits(8, worst_case_stuffing=False) == 111
     assert classic_frame_bits(8) == 135
 
@@ -104,7 +104,7 @@ def test_frame_bits_dispatch() -> None:
 
 def test_control_cycle_budget_from_design() -> None:
     # one ENC_POS and two drive commands per cycle, 8-byte base frames, 1 kHz, 1 Mbit/s
-    assert 3 * frame_bits(8, worst_case_stuffing=False).total == 333  # DESIGN.md: ~300 bits
+    assert 3 * frame_bits(8, worst_case_stuffing=False).total == 333  # docs/design.md §4.2: ~300 bits
     cycle = 3 * frame_bits(8).duration(1_000_000)
     assert cycle == pytest.approx(405e-6)
     assert bus_load(1000 * cycle, 1.0) == pytest.approx(0.405)

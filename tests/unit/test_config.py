@@ -25,7 +25,7 @@ def test_paper_scenario_is_the_issue_one():
     assert sc.plant.initial_angle_rad == 0.1
     assert [(e.time_s, e.torque_nm) for e in sc.disturbances] == [(5.0, 0.2)]
     assert sc.duration_s == 10.0
-    # DESIGN.md defaults.
+    # docs/design.md §2 defaults.
     assert sc.plant.backlash_half_gap_rad == 0.02
     assert sc.plant.mesh_stiffness_nm_rad == 2000.0
     assert sc.encoder.counts_per_rev == 2**14

@@ -1,6 +1,6 @@
 """The CAN database dbc/dadhil.dbc and the contract check of Codec.load.
 
-The numbers here (IDs, rates) are the DESIGN.md protocol table: these tests pin
+The numbers here (IDs, rates) are the protocol table of docs/design.md §4.2: these tests pin
 the DBC to the design, they are not a second home for the layout.
 """
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from dadhil.protocol.codec import Codec, CrcError, DriveFault, DriveMode, DriveS
 from dadhil.protocol.encoder import quantize
 from firmware_sim.emulator import Outgoing, Rig, load_torque
 from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
+from firmware_sim.summary import Rejections, RigCounts, WatchdogTrips
 
 CODEC = Codec.load()
 TORQUE = int(DriveMode.TORQUE)
@@ -79,7 +81,7 @@ def test_lockstep_equals_the_offline_period_stepper_bit_for_bit(boot_periods):
         ref.period(t1, t2, load_torque(sc, k * sc.period_s))
     assert [tr.cause for tr in rig.transitions] == ["boot", "boot", "enable", "enable"]
     assert rig.released
-    assert rig.summary()["released_at_s"] == pytest.approx(boot_periods * sc.period_s)
+    assert rig.summary().released_at_s == pytest.approx(boot_periods * sc.period_s)
     assert np.array_equal(rig.x, ref.x)
     assert rig.t == pytest.approx((boot_periods + n) * sc.period_s)
 
@@ -103,7 +105,7 @@ def test_hold_until_armed_then_release():
     client.pair(rig, 0.2, 0.05)
     frames = rig.step_period()
     assert rig.released
-    assert rig.summary()["released_at_s"] == pytest.approx(0.020)
+    assert rig.summary().released_at_s == pytest.approx(0.020)
     assert not np.array_equal(rig.x, x0)
 
 
@@ -123,7 +125,7 @@ def test_the_running_heartbeat_releases_the_brake():
     rig.receive(client.heartbeat.frame_id, client.heartbeat.pack(2))  # RUNNING
     client.pair(rig, 0.05, 0.05)
     rig.step_period()
-    assert rig.summary()["released_at_s"] == pytest.approx(0.030)
+    assert rig.summary().released_at_s == pytest.approx(0.030)
     assert not np.array_equal(rig.x, x0)
 
 
@@ -165,9 +167,14 @@ def test_watchdog_trips_exactly_50_ms_after_the_last_valid_command_in_lockstep()
     assert first_fault[1][1] == DriveFault.TIMEOUT
     assert 0.0 <= first_fault[0] - trips[0].t < 0.010 + 1e-9
     summary = rig.summary()
-    assert summary["rejected"]["DRV1_CMD"]["crc"] == 80
-    assert summary["watchdog_trips"]["DRV1"]["TIMEOUT"] == 1
+    assert summary.rejected["DRV1_CMD"].crc == 80
+    assert summary.watchdog_trips["DRV1"] == WatchdogTrips(timeout=1, heartbeat=0)
+    assert summary.drives["DRV1"].state is DriveState.FAULT
+    assert summary.drives["DRV1"].fault_names == "TIMEOUT"
     assert rig.drives[0].output == 0.0
+    # The counts survive their JSON form exactly (what the HIL parent reads back).
+    assert summary.transitions and summary.rejected_by_reason.total > 0  # or this checks nothing
+    assert RigCounts.from_dict(json.loads(json.dumps(summary.to_dict()))) == summary
 
 
 def test_realtime_command_applies_at_its_arrival_sub_step():
@@ -239,9 +246,9 @@ def test_rejected_frames_are_counted_and_never_applied():
     assert jumped is not None
     rig.receive(client.cmd1.frame_id, jumped)  # counter jump of 6 > 3
     assert rig.drives[0].output == pytest.approx(0.2)
-    reasons = rig.summary()["rejected"]["DRV1_CMD"]
-    assert reasons == {"dlc": 1, "crc": 1, "stale": 1, "counter_jump": 1}
-    assert rig.summary()["received"]["DRV1_CMD"] == 1
+    reasons = rig.summary().rejected["DRV1_CMD"]
+    assert reasons == Rejections(dlc=1, crc=1, stale=1, counter_jump=1)
+    assert rig.summary().received["DRV1_CMD"] == 1
 
 
 def test_sent_frame_faults_freeze_corrupt_and_delay():

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+import os
+import signal
 import threading
 
 import can
@@ -9,9 +12,23 @@ import pytest
 
 from dadhil.config import load_scenario
 from dadhil.protocol.codec import Codec, DriveMode, DriveState
+from firmware_sim.__main__ import main
 from firmware_sim.emulator import Emulator
+from firmware_sim.summary import EmulatorSummary
 
 CODEC = Codec.load()
+
+# The keys of the --json object, in order: the contract with the HIL parent and the tests.
+SUMMARY_KEYS = [
+    "scenario", "timing", "seed", "stop_reason", "period_s", "plant_step_s",
+    "plant_time_s", "released_at_s", "sent", "received", "rejected", "rejected_by_reason",
+    "ignored_frames", "watchdog_trips", "fault_trips", "drives", "faults_injected",
+    "transitions", "backlash_half_gap_rad", "gap_crossings_per_mesh",
+    "send_errors", "wall_s", "cpu_s", "cpu_fraction",
+]  # fmt: skip
+REALTIME_KEYS = [
+    "epoch_t0", "lag", "late_sends", "late_threshold_us", "skipped_periods", "spin_us",
+]  # fmt: skip
 
 
 @pytest.mark.parametrize("timing", ["lockstep", "realtime"])
@@ -22,8 +39,8 @@ def test_emulator_runs_on_a_bus_without_fileno(timing):
     emulator = Emulator(
         load_scenario("paper"), CODEC, emu_bus, timing=timing, duration_s=0.3, release="start"
     )
-    result: dict = {}
-    runner = threading.Thread(target=lambda: result.update(emulator.run()), daemon=True)
+    results: list[EmulatorSummary] = []
+    runner = threading.Thread(target=lambda: results.append(emulator.run()), daemon=True)
     runner.start()
     cmd1, cmd2 = CODEC.encoder("DRV1_CMD"), CODEC.encoder("DRV2_CMD")
     heartbeat = CODEC.encoder("CTRL_HEARTBEAT")
@@ -56,12 +73,79 @@ def test_emulator_runs_on_a_bus_without_fileno(timing):
         emu_bus.shutdown()
         client.shutdown()
     assert not runner.is_alive()
-    assert result["stop_reason"] == "duration reached"
-    assert result["plant_time_s"] == pytest.approx(0.3)
+    (result,) = results
+    assert result.stop_reason == "duration reached"
+    assert result.rig.plant_time_s == pytest.approx(0.3)
     assert DriveState.BOOT in states and DriveState.IDLE in states and DriveState.ARMED in states
+    assert {d.state for d in result.rig.drives.values()} == {DriveState.ARMED}
     if timing == "lockstep":
-        assert result["sent"]["ENC_POS"] == 301
-        assert result["received"]["DRV1_CMD"] == 300
+        assert result.rig.sent["ENC_POS"] == 301
+        assert result.rig.received["DRV1_CMD"] == 300
+        assert result.realtime is None
     else:
-        assert result["sent"]["ENC_POS"] + result["realtime"]["skipped_periods"] >= 290
-        assert result["realtime"]["lag"]["p50_us"] is not None
+        assert result.realtime is not None
+        assert result.rig.sent["ENC_POS"] + result.realtime.skipped_periods >= 290
+        assert result.realtime.lag.p50_us is not None
+    # The JSON form: today's keys, and back to the same summary through JSON text.
+    data = result.to_dict()
+    keys = SUMMARY_KEYS + (["realtime"] if timing == "realtime" else [])
+    assert list(data) == keys
+    if timing == "realtime":
+        assert list(data["realtime"]) == REALTIME_KEYS
+        assert list(data["realtime"]["lag"]) == ["p50_us", "p99_us", "max_us", "mean_us"]
+    assert EmulatorSummary.from_dict(json.loads(json.dumps(data))) == result
+    assert EmulatorSummary.from_dict(data).to_dict() == data
+
+
+def test_summary_from_dict_names_the_bad_key():
+    summary = Emulator(
+        load_scenario("paper"), CODEC, can.Bus(interface="virtual", channel="keys")
+    ).summary()
+    assert EmulatorSummary.from_dict(summary.to_dict()) == summary  # before any run too
+    assert summary.gap_crossings == 0 and summary.stop_reason == "stopped"
+    data = summary.to_dict()
+    del data["received"]
+    with pytest.raises(ValueError, match="emulator summary: received: missing"):
+        EmulatorSummary.from_dict(data)
+    data = summary.to_dict()
+    data["rejected"]["DRV1_CMD"]["crc"] = "3"
+    with pytest.raises(ValueError, match=r"rejected\.DRV1_CMD\.crc: expected an integer"):
+        EmulatorSummary.from_dict(data)
+    data = summary.to_dict()
+    data["drives"]["DRV2"]["state"] = "ASLEEP"
+    with pytest.raises(ValueError, match=r"drives\.DRV2\.state: expected a drive state"):
+        EmulatorSummary.from_dict(data)
+    with pytest.raises(ValueError, match="expected a JSON object"):
+        EmulatorSummary.from_dict([])
+
+
+def test_sigterm_stops_a_run_cleanly_and_the_old_handler_comes_back(tmp_path):
+    caught: list[int] = []
+
+    def ours(signum: int, frame: object) -> None:
+        caught.append(signum)
+
+    previous = signal.signal(signal.SIGTERM, ours)
+    out = tmp_path / "summary.json"
+    listener = can.Bus(interface="virtual", channel="sigterm")
+
+    def kill_once_running() -> None:
+        listener.recv(60)  # the first ENC_POS: the stop handlers are in place
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    killer = threading.Thread(target=kill_once_running, daemon=True)
+    try:
+        killer.start()
+        argv = ["-i", "virtual", "-c", "sigterm", "--release", "start", "--json", str(out)]
+        status = main([*argv, "--duration", "30"])  # the duration only bounds a failure
+        after = signal.getsignal(signal.SIGTERM)
+    finally:
+        killer.join(5)
+        listener.shutdown()
+        signal.signal(signal.SIGTERM, previous)
+    assert status == 0
+    assert caught == []  # the emulator's handler took the signal
+    assert after is ours  # and gave the old one back
+    summary = EmulatorSummary.from_dict(json.loads(out.read_text()))
+    assert summary.stop_reason == "SIGTERM"
+    assert summary.timing == "realtime" and summary.rig.plant_time_s < 30

@@ -1,4 +1,4 @@
-"""The metric definitions of DESIGN.md section 4."""
+"""The metric definitions of docs/design.md §6."""
 
 from __future__ import annotations
 

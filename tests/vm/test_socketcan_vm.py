@@ -25,6 +25,7 @@ from typing import Any
 import pytest
 
 from dadhil.protocol.codec import Codec, EncoderPosition, EncoderStatus
+from firmware_sim.summary import EmulatorSummary
 
 pytestmark = pytest.mark.vm
 
@@ -150,10 +151,10 @@ def test_lockstep_controller_run_on_vcan0_is_clean(vm_run: Run) -> None:
 
 
 def test_emulator_on_vcan0_saw_every_command(vm_run: Run) -> None:
-    emu = vm_run.json("emulator.json")
-    text = json.dumps(emu)
+    emu = EmulatorSummary.from_dict(vm_run.json("emulator.json"))
     assert vm_run.rc("emulator") == 0, vm_run.diagnostics()
-    assert "lockstep" in text
+    assert emu.timing == "lockstep" and emu.stop_reason == "SIGTERM"
+    assert emu.rig.rejected_by_reason.total == 0 and not emu.send_errors
     log = vm_run.text("emulator.log")
     assert "rejected: dlc 0, crc 0, stale 0, counter_jump 0" in log, log[-2000:]
     assert "TIMEOUT 0, HEARTBEAT 0; DRV2 TIMEOUT 0, HEARTBEAT 0" in log, log[-2000:]

@@ -25,7 +25,7 @@ stamp peer_done
 # Emulator first; it warms numba, then logs "lockstep run: ..." and waits for the
 # controller's commands (lockstep: the VM's slowness cannot cause misses).
 "$PY" -m firmware_sim -i socketcan -c vcan0 --scenario paper --timing lockstep \
-    --summary-json "$OUT/emulator.json" > "$OUT/emulator.log" 2>&1 &
+    --json "$OUT/emulator.json" > "$OUT/emulator.log" 2>&1 &
 EMU=$!
 i=0
 until grep -q "lockstep run" "$OUT/emulator.log" 2>/dev/null; do

@@ -13,9 +13,7 @@ exits 1. Nothing already written is removed.
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -26,11 +24,18 @@ from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemaining
 from rich.table import Table
 
 from dadhil import __version__
+from dadhil.bus.shell import (
+    EXIT_FAULT,
+    EXIT_USAGE,
+    OneLineParser,
+    add_bus_arguments,
+    add_host_arguments,
+    bus_kwargs,
+    check_host_arguments,
+    open_bus,
+)
 from dadhil.config import Scenario, builtin_scenarios, load_scenario
 from dadhil.errors import ConfigError, DadhilError
-
-EXIT_USAGE = 2
-EXIT_FAULT = 1
 
 
 class DelayedProgress:
@@ -178,56 +183,43 @@ def _print_loop_summary(title: str, summary: dict[str, Any]) -> None:
     console.print(_timing_table(summary))
 
 
-def _add_bus_args(p: argparse.ArgumentParser, required: bool) -> None:
-    p.add_argument("-i", "--interface", required=required, help="python-can interface")
-    p.add_argument("-c", "--channel", required=required, help="python-can channel")
-    p.add_argument("-b", "--bitrate", type=int, help="bitrate, bit/s")
-
-
-def _scenario_with_rate(name: str, rate: float | None) -> str:
-    if rate is None:
-        return name
-    from dadhil.app.hil import scenario_override
-
-    path = Path(tempfile.mkdtemp(prefix="dadhil-run-")) / "scenario.toml"
-    path.write_text(scenario_override(name, rate, "realtime"))
-    return str(path)
-
-
-def _load_with_rate(name: str, rate: float | None) -> Scenario:
-    """The scenario with ``--rate`` applied; a bad rate is reported as the option."""
-    path = _scenario_with_rate(name, rate)
+def _run_scenario(args: argparse.Namespace) -> Scenario:
+    """The scenario of ``run``/``hil`` with ``--rate`` and ``--timing`` applied, parsed once."""
+    scenario = load_scenario(args.scenario).with_emulator(timing=args.timing)
     try:
-        return load_scenario(path)
+        return scenario.with_loop(rate_hz=args.rate)
     except ConfigError as exc:
-        raise ConfigError(str(exc).replace(f"{path}: loop.rate_hz", "--rate")) from None
-    finally:
-        if path != name:
-            shutil.rmtree(Path(path).parent, ignore_errors=True)
+        if exc.key == "loop.rate_hz":
+            raise exc.as_option("--rate") from None
+        raise ConfigError(f"--rate {args.rate:g}: {exc}") from None
+
+
+def _controller_bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    kwargs = bus_kwargs(args.bus_kwargs)
+    if args.spin_us is not None:
+        kwargs["busy_poll_us"] = args.spin_us
+    return kwargs
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from dadhil.node.loop import LoopOptions, open_bus, run_controller
+    from dadhil.node.loop import LoopOptions, run_controller
 
     _check_run_args(args)
-    scenario = _load_with_rate(args.scenario, args.rate)
+    scenario = _run_scenario(args)
     options = LoopOptions.for_run(
         scenario,
         duration_s=args.duration,
-        timing=args.timing,
         encoder_timeout_ms=args.encoder_timeout_ms,
-        realtime=args.rt,
+        rt_priority=args.rt_priority,
         cpu=args.cpu,
     )
-    extra = {} if args.busy_poll_us is None else {"busy_poll_us": args.busy_poll_us}
-    if extra and args.interface != "unixcan":
-        raise DadhilError("--busy-poll-us applies to -i unixcan only")
-    bus = open_bus(args.interface, args.channel, args.bitrate, **extra)
+    bus = open_bus(args.interface, args.channel, args.bitrate, **_controller_bus_kwargs(args))
     try:
-        summary = run_controller(bus, scenario, options, dashboard=not args.quiet).result
+        loop = run_controller(bus, scenario, options, dashboard=not args.quiet)
     finally:
         bus.shutdown()
-    return _finish(args, f"dadhil run: {scenario.name}", summary)
+    assert loop.summary is not None
+    return _finish(args, f"dadhil run: {scenario.name}", loop.summary.to_dict())
 
 
 def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> int:
@@ -247,8 +239,9 @@ def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> in
 def _check_run_args(args: argparse.Namespace) -> None:
     if args.duration is not None and not 0.0 < args.duration <= 86400.0:
         raise DadhilError(f"--duration {args.duration:g}: must be in (0, 86400] s")
-    if args.cpu is not None and args.cpu < 0:
-        raise DadhilError(f"--cpu {args.cpu}: must be a CPU number >= 0")
+    if args.spin_us is not None and args.interface not in (None, "unixcan"):
+        raise DadhilError("--spin-us applies to -i unixcan only")
+    check_host_arguments(args)
 
 
 def cmd_hil(args: argparse.Namespace) -> int:
@@ -262,35 +255,27 @@ def cmd_hil(args: argparse.Namespace) -> int:
     if (args.interface is None) != (args.channel is None):
         raise DadhilError("give both -i and -c, or neither (a private unixcan bus)")
     opts = HilOptions(
-        scenario=args.scenario,
+        scenario=_run_scenario(args),
         duration_s=args.duration,
-        rate_hz=args.rate,
-        timing=args.timing,
         interface=args.interface,
         channel=args.channel,
         bitrate=args.bitrate,
+        bus_kwargs=_controller_bus_kwargs(args),
         dashboard=not args.quiet,
-        realtime=args.rt,
+        rt_priority=args.rt_priority,
         cpu=args.cpu,
         emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
         encoder_timeout_ms=args.encoder_timeout_ms,
-        busy_poll_us=args.busy_poll_us,
     )
     summary = run_hil(opts).summary
-    return _finish(args, f"dadhil hil: {summary['scenario']} ({args.timing})", summary)
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports usage errors as one line, like every other error."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+    title = f"dadhil hil: {summary.loop.scenario} ({summary.timing})"
+    return _finish(args, title, summary.to_dict())
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="dadhil", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = OneLineParser(prog="dadhil", description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--version", action="version", version=f"dadhil {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     scen_help = f"packaged scenario ({', '.join(builtin_scenarios())}) or a .toml path"
 
     sim = sub.add_parser("sim", help="offline closed-loop simulation of one design")
@@ -322,7 +307,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("hil", "emulator process + controller on a private bus: the HIL demo"),
     ):
         p = sub.add_parser(name, help=helptext)
-        _add_bus_args(p, required=name == "run")
+        add_bus_arguments(p, required=name == "run")
+        add_host_arguments(p)
         p.add_argument("--scenario", default="paper", help=scen_help)
         p.add_argument("--duration", type=float, help="run time, s (default: the scenario's)")
         p.add_argument("--rate", type=float, help="loop rate, Hz (default: the scenario's)")
@@ -338,13 +324,11 @@ def build_parser() -> argparse.ArgumentParser:
             help="SAFE after this long without a valid ENC_POS (default: 3 periods)",
         )
         p.add_argument(
-            "--busy-poll-us",
+            "--spin-us",
             type=float,
             help="unixcan: spin this long in recv before sleeping (default 100; about the "
             "period: a core busy, the lowest latency)",
         )
-        p.add_argument("--rt", action="store_true", help="SCHED_FIFO and CPU affinity")
-        p.add_argument("--cpu", type=int, help="with --rt: the CPU to pin to")
         p.add_argument("--json", metavar="OUT.json", help="write the summary")
         p.add_argument("--quiet", action="store_true", help="no dashboard, no table")
         if name == "hil":

@@ -2,10 +2,11 @@
 
 It makes a private ``unixcan`` bus (a fresh 0700 directory, removed at the end)
 unless ``-i/-c`` name one (e.g. ``-i socketcan -c vcan0``), starts
-``firmware_sim`` as a **separate process** on it, runs the controller loop of
-:mod:`dadhil.node.loop` in this process, then stops both and reports tracking and
-timing metrics. The emulator gets the same scenario, with the command-line
-overrides (rate, timing) written into a small scenario file that inherits it.
+``firmware_sim`` as a **separate process** on it, runs the controller node of
+:mod:`dadhil.node.loop` in this process, then stops both and reports tracking
+and timing metrics. The scenario is parsed once, here, with the command-line
+overrides applied; the emulator gets it as a complete scenario file
+(:func:`~dadhil.config.dump_scenario`).
 
 Clean-up is unconditional: the emulator is asked to stop (SIGTERM), killed if it
 does not within a few seconds, and dies with this process if this process is
@@ -15,7 +16,6 @@ killed (``PR_SET_PDEATHSIG``); the bus directory and its socket files are remove
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import json
 import os
 import shutil
@@ -24,65 +24,30 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dadhil.config import Scenario, load_scenario
-from dadhil.errors import ConfigError, DadhilError
-from dadhil.node.loop import (
-    ControlLoop,
-    LoopOptions,
-    open_bus,
-    run_controller,
-)
-
-PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except (OSError, AttributeError):
-        pass
+from dadhil.bus.shell import die_with_parent, open_bus
+from dadhil.config import Scenario, dump_scenario
+from dadhil.errors import DadhilError
+from dadhil.node.loop import CycleLog, LoopOptions, LoopSummary, run_controller
+from firmware_sim.summary import EmulatorSummary
 
 
 @dataclass(frozen=True)
 class HilOptions:
-    scenario: str
+    scenario: Scenario  # with the run's overrides (rate, timing) already applied
     duration_s: float | None = None
-    rate_hz: float | None = None
-    timing: str = "realtime"
-    interface: str | None = None
+    interface: str | None = None  # None: a private unixcan bus
     channel: str | None = None
     bitrate: int | None = None
+    bus_kwargs: dict[str, Any] = field(default_factory=dict)  # the controller's can.Bus
     dashboard: bool = False
-    realtime: bool = False
+    rt_priority: int = 0
     cpu: int | None = None
     emulator_args: tuple[str, ...] = ()
     encoder_timeout_ms: float | None = None
-    busy_poll_us: float | None = None  # unixcan: spin this long in recv before sleeping
-
-
-def scenario_override(base: str, rate_hz: float | None, timing: str) -> str:
-    """TOML of a scenario that inherits ``base`` and sets the run's overrides.
-
-    A new loop rate keeps the base's command delay unless that is longer than
-    the new period, which it then becomes (the design supports one period).
-    """
-    ref = base if not (base.endswith(".toml") or Path(base).exists()) else str(Path(base).resolve())
-    name = load_scenario(base).name
-    lines = [
-        f"base = {json.dumps(ref)}",
-        f"name = {json.dumps(name)}",
-        "[emulator]",
-        f"timing = {json.dumps(timing)}",
-    ]
-    if rate_hz is not None:
-        delay = min(load_scenario(base).loop.command_delay_s, 1.0 / rate_hz)
-        lines += ["[loop]", f"rate_hz = {rate_hz!r}", f"command_delay_s = {delay!r}"]
-    return "\n".join(lines) + "\n"
 
 
 @contextlib.contextmanager
@@ -98,7 +63,7 @@ def emulator_process(
     """``python -m firmware_sim`` on the bus; always stopped on exit."""
     cmd = [
         sys.executable, "-m", "firmware_sim", "-i", interface, "-c", channel,
-        "--scenario", str(scenario_file), "--summary-json", str(workdir / "emulator.json"),
+        "--scenario", str(scenario_file), "--json", str(workdir / "emulator.json"),
     ]  # fmt: skip
     if bitrate:
         cmd += ["-b", str(bitrate)]
@@ -110,7 +75,7 @@ def emulator_process(
         stdin=subprocess.DEVNULL,
         stdout=log_file,
         stderr=subprocess.STDOUT,
-        preexec_fn=_die_with_parent,
+        preexec_fn=die_with_parent,
     )
     try:
         yield child
@@ -133,33 +98,68 @@ def _tail(path: Path, lines: int = 3) -> str:
     return " | ".join(text[-lines:])
 
 
-@dataclass
-class HilResult:
-    summary: dict[str, Any]  # controller summary, with the emulator's under "emulator"
-    loop: ControlLoop  # per-cycle records in .log
+@dataclass(frozen=True)
+class HilSummary:
+    """The controller's summary, the emulator's, and how the emulator ended."""
+
+    loop: LoopSummary
+    emulator: EmulatorSummary | None  # None: it wrote none (it died)
+    timing: str
+    emulator_exit: str | None = None  # "emulator exited 1: <its last lines>" when it failed
 
     @property
     def cause(self) -> str | None:
-        cause = self.summary.get("cause")
-        return None if cause is None else str(cause)
+        """Why the run ended in SAFE (None after a clean run), with the emulator's exit."""
+        cause = self.loop.cause
+        if cause is not None and self.emulator_exit is not None:
+            return f"{cause} ({self.emulator_exit})"
+        return cause
+
+    @property
+    def gap_crossings(self) -> int | None:
+        """Times a mesh entered its gap, from the emulator's truth plant."""
+        return None if self.emulator is None else self.emulator.gap_crossings
+
+    def to_dict(self) -> dict[str, Any]:
+        out = self.loop.to_dict()
+        out["cause"] = self.cause
+        if self.emulator is not None:
+            out["emulator"] = self.emulator.to_dict()
+            out["gap_crossings"] = self.emulator.gap_crossings
+        out["timing"] = self.timing
+        return out
+
+
+@dataclass
+class HilResult:
+    summary: HilSummary
+    log: CycleLog  # the controller's per-cycle records
+
+    @property
+    def cause(self) -> str | None:
+        return self.summary.cause
 
 
 def run_hil(opts: HilOptions) -> HilResult:
-    """Run the HIL demo; the summary's ``cause`` says why it ended in SAFE, if it did."""
-    scenario: Scenario = load_scenario(opts.scenario)  # validate before starting anything
+    """Run the HIL demo; ``result.cause`` says why it ended in SAFE, if it did."""
+    scenario = opts.scenario
+    options = LoopOptions.for_run(
+        scenario,
+        duration_s=opts.duration_s,
+        encoder_timeout_ms=opts.encoder_timeout_ms,
+        rt_priority=opts.rt_priority,
+        cpu=opts.cpu,
+        # The emulator is ours: wait as long as its start takes (seconds of imports
+        # on a slow host), but stop at once if it exits (peer_alive below).
+        start_timeout_s=120.0,
+    )
     work = Path(tempfile.mkdtemp(prefix="dadhil-hil-"))  # 0700
     cleanup = [work]
     try:
         scenario_file = work / "scenario.toml"
-        scenario_file.write_text(scenario_override(opts.scenario, opts.rate_hz, opts.timing))
-        try:
-            scenario = load_scenario(str(scenario_file))
-        except ConfigError as exc:
-            raise ConfigError(
-                str(exc).replace(f"{scenario_file}: loop.rate_hz", "--rate")
-            ) from None
+        scenario_file.write_text(dump_scenario(scenario))
         env = dict(os.environ)
-        bus_kwargs: dict[str, Any] = {}
+        bus_kwargs = dict(opts.bus_kwargs)
         if opts.interface is None:
             interface, channel = "unixcan", "hil"
             # A Unix socket path has at most 107 bytes: keep the bus directory short.
@@ -171,24 +171,12 @@ def run_hil(opts: HilOptions) -> HilResult:
                 cleanup.append(base)
             env["DADHIL_UNIXCAN_DIR"] = str(base)
             bus_kwargs["base_dir"] = str(base)
-            if opts.busy_poll_us is not None:
-                bus_kwargs["busy_poll_us"] = opts.busy_poll_us
         else:
             interface = opts.interface
             channel = opts.channel or ""
             if not channel:
                 raise DadhilError("-i given without -c: name the channel too")
-        options = LoopOptions.for_run(
-            scenario,
-            duration_s=opts.duration_s,
-            timing=opts.timing,
-            encoder_timeout_ms=opts.encoder_timeout_ms,
-            realtime=opts.realtime,
-            cpu=opts.cpu,
-            # The emulator is ours: wait as long as its start takes (seconds of imports
-            # on a slow host), but stop at once if it exits (peer_alive below).
-            start_timeout_s=120.0,
-        )
+        exit_detail = None
         with emulator_process(
             scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args
         ) as child:
@@ -203,20 +191,17 @@ def run_hil(opts: HilOptions) -> HilResult:
                 )
             finally:
                 bus.shutdown()
-            summary = loop.result
+            assert loop.summary is not None
             code = child.poll()
-            if summary.get("cause") and code not in (None, 0):
-                detail = _tail(work / "emulator.log")
-                summary["cause"] = f"{summary['cause']} (emulator exited {code}: {detail})"
-        emu = work / "emulator.json"
-        if emu.exists():
-            with contextlib.suppress(ValueError, OSError):
-                summary["emulator"] = json.loads(emu.read_text())
-                per_mesh = summary["emulator"].get("gap_crossings_per_mesh")
-                if per_mesh is not None:  # from the emulator's truth plant
-                    summary["gap_crossings"] = int(sum(per_mesh))
-        summary["timing"] = opts.timing
-        return HilResult(summary, loop)
+            if loop.summary.cause and code not in (None, 0):
+                exit_detail = f"emulator exited {code}: {_tail(work / 'emulator.log')}"
+        emulator = None
+        emu_file = work / "emulator.json"
+        if emu_file.exists():
+            with contextlib.suppress(ValueError, OSError, DadhilError):
+                emulator = EmulatorSummary.from_dict(json.loads(emu_file.read_text()))
+        summary = HilSummary(loop.summary, emulator, scenario.emulator.timing, exit_detail)
+        return HilResult(summary, loop.log)
     finally:
         for path in cleanup:
             shutil.rmtree(path, ignore_errors=True)

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
-from dadhil.control.metrics import tracking_metrics
+from dadhil.control.metrics import scenario_metrics
 from dadhil.protocol.encoder import quantize
 from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
 
@@ -113,7 +113,7 @@ def simulate(
     if progress is not None:
         progress(1.0)
     theta = np.array(theta_l)
-    ref = np.array([ctrl.reference(tk)[0] for tk in t])  # type: ignore[attr-defined]
+    ref = np.array([ctrl.reference(tk)[0] for tk in t])
     u = np.array(u_l)
     tau1 = np.array(tau1_l)
     tau2 = np.array(tau2_l)
@@ -133,14 +133,5 @@ def simulate(
         gap_crossings=crossings,
         wall_s=wall,
     )
-    amplitude = (
-        abs(scenario.reference.amplitude_rad) if scenario.reference.kind != "constant" else 0.0
-    )
-    result.metrics = tracking_metrics(
-        t,
-        err,
-        reference_amplitude=amplitude,
-        events=[ev.time_s for ev in scenario.disturbances],
-        gap_crossings=sum(crossings),
-    )
+    result.metrics = scenario_metrics(scenario, t, err, gap_crossings=sum(crossings))
     return result

@@ -57,6 +57,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, required: bool = False
     group.add_argument(
         "--bus-kwargs",
         nargs="+",
+        action="extend",  # given twice, both count (python-can's would keep the last)
         default=[],
         metavar="KEY=VALUE",
         help="extra keyword arguments of can.Bus, e.g. --bus-kwargs fd=True receive_own_messages=0",
@@ -115,7 +116,7 @@ def open_bus(
                 "or configure one for python-can"
             ) from None
         reason = " ".join(str(exc).split()) or type(exc).__name__
-        raise BusError(f"cannot open the CAN bus -i {interface} -c {channel}: {reason}") from None
+        raise BusError(f"cannot open CAN bus -i {interface} -c {channel}: {reason}") from None
 
 
 def apply_realtime(priority: int, cpu: int | None) -> list[str]:
@@ -156,7 +157,8 @@ def install_stop_handlers(on_stop: Callable[[str], None]) -> Callable[[], None]:
 
     def restore() -> None:
         for sig, old in previous.items():
-            signal.signal(sig, old)
+            # None: the old handler was not installed from Python; the default is the best guess.
+            signal.signal(sig, signal.SIG_DFL if old is None else old)
 
     return restore
 

@@ -12,7 +12,7 @@ than through numpy). The time-varying Kalman filter runs through filterpy until
 its covariance has converged, then hands over to the same float fast path with
 the steady-state gain; a missing reading takes it back to the covariance form.
 
-Allocation (DESIGN.md section 1): dual drive ``tau1 = tau_b + max(u, 0)``,
+Allocation (docs/design.md §3.8): dual drive ``tau1 = tau_b + max(u, 0)``,
 ``tau2 = tau_b + max(-u, 0)``; single motor ``tau1 = u``, ``tau2 = 0``. The net
 command is saturated to what the allocation can deliver inside the drive clamp,
 and the observer is fed the saturated value, so it never winds up.
@@ -78,6 +78,7 @@ class Allocation:
 class Controller(Protocol):
     """What the simulation and the real-time loop need from a controller."""
 
+    reference: Reference  # r(t), r'(t): what the controller tracks
     allocation: Allocation
     u: float
     disturbance: float

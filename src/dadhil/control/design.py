@@ -2,7 +2,7 @@
 
 Pure functions: matrices in, matrices out, no clock and no I/O.
 
-Design model (DESIGN.md section 1), x = [theta, theta'], u the net motor-side
+Design model (docs/design.md §3.1), x = [theta, theta'], u the net motor-side
 torque (N m), w = [r, r', d, d'] the exosystem state::
 
     x' = A x + B u + P w          A = [[0, 1], [a, -b]],  B = [0, c]^T

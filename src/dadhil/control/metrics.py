@@ -1,4 +1,4 @@
-"""Tracking metrics, defined once (DESIGN.md section 4) for sim, hil, report and benchmarks.
+"""Tracking metrics, defined once (docs/design.md §6) for sim, hil, report and benchmarks.
 
 All functions are pure and take sampled arrays: ``t`` (s, increasing) and the
 tracking error ``e = theta - r`` (rad) at the same instants.
@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
+
+from dadhil.config import Scenario
 
 BAND_FRACTION = 0.02
 
@@ -102,3 +104,24 @@ def tracking_metrics(
     if gap_crossings is not None:
         out["gap_crossings"] = int(gap_crossings)
     return out
+
+
+def scenario_metrics(
+    scenario: Scenario,
+    t: ArrayLike,
+    e: ArrayLike,
+    *,
+    until_s: float | None = None,
+    gap_crossings: int | None = None,
+) -> dict[str, Any]:
+    """:func:`tracking_metrics` with the scenario's band and load-step times.
+
+    The band follows the reference's amplitude (none for a constant reference);
+    load steps at or after ``until_s`` (a run cut short) are not events of the run.
+    """
+    ref = scenario.reference
+    amplitude = abs(ref.amplitude_rad) if ref.kind != "constant" else 0.0
+    events = [ev.time_s for ev in scenario.disturbances if until_s is None or ev.time_s < until_s]
+    return tracking_metrics(
+        t, e, reference_amplitude=amplitude, events=events, gap_crossings=gap_crossings
+    )

@@ -1,0 +1,589 @@
+"""The controller node's pure core: events with explicit times in, frames to send out.
+
+:class:`Supervisor` decides everything the controller node does on the bus
+and keeps no clock, no bus and no threads: every method takes the time ``t``
+(seconds of the shell's monotonic clock) and returns an :class:`Output`, the
+frames to send now. The shell (:mod:`dadhil.node.loop`) only reads the bus and
+the clock, calls these methods and sends what they return. Tests feed frames
+by hand with explicit times (``tests/unit/test_supervisor.py``).
+
+Events
+    ``start(t)``, ``on_frame(t, frame_id, data)`` (dispatches to
+    ``on_encoder``, ``on_status``, ``on_estop``; other IDs are not ours and
+    are ignored), ``on_timer(t, bus_idle=...)`` (at every wake-up of the shell;
+    ``bus_idle`` says the bus had nothing queued until ``t``),
+    ``on_signal(t, name)``, ``on_peer_exit(t, what)``, ``on_send_error(t, exc)``.
+    :meth:`Supervisor.deadline` says when ``on_timer`` is due at the latest.
+
+Phases (docs/design.md §4.4), each visible in CTRL_HEARTBEAT's State
+    1. ``INIT``: DISABLE to both drives on every encoder frame until they
+       report IDLE (or ARMED).
+    2. ``READY``: enable them (torque mode, zero torque) until both report
+       ARMED, then ramp the preload bias in over ``ramp_s`` while the rig's
+       brake still holds the pendulum, and hold it for ``settle_s``.
+    3. ``RUNNING``: announced at once by a heartbeat (the rig releases its
+       brake on it); cycle k is at reference time t = k T.
+    4. ``STOPPING`` after the run time: DISABLE for ``stop_cycles`` encoder
+       frames, then ``STOPPED`` (the end of a clean run).
+    5. ``SAFE`` from any phase, for one :class:`SafeCause`: torques to zero and
+       drives disabled at once, repeated every period whatever the encoder
+       does; an ESTOP when a drive still reports ARMED (or no drive ever
+       spoke) ``safe_window_s`` later, and the run ends. The first cause is kept.
+
+Cycles
+    Every ENC_POS frame is one cycle of the drives' command stream. Frames
+    lost on the bus are learnt from the alive counter (the CRC checked) and
+    coasted through, so the controller's reference time stays in step with the
+    plant's. The heartbeat goes out every ``heartbeat_period_s`` worth of
+    encoder frames (plant time, so lockstep runs keep it in step), after the
+    commands, and from the timer when no encoder frame comes.
+
+Limits: one controller, two drives, one encoder. Nothing here raises for a
+frame from the bus: a bad frame is counted and may lead to SAFE.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from dadhil.config import Scenario
+from dadhil.control.controller import Controller, build_controller
+from dadhil.protocol.codec import (
+    Codec,
+    ControllerState,
+    CounterJumpError,
+    DriveFault,
+    DriveMode,
+    DriveState,
+    EstopReason,
+    FrameError,
+    Node,
+    fault_names,
+)
+
+log = logging.getLogger("dadhil.node")
+
+
+class Phase(enum.Enum):
+    INIT = "INIT"
+    READY = "READY"
+    RUNNING = "RUNNING"
+    STOPPING = "STOPPING"
+    STOPPED = "STOPPED"
+    SAFE = "SAFE"
+
+
+HEARTBEAT_STATE = {
+    Phase.INIT: ControllerState.INIT,
+    Phase.READY: ControllerState.READY,
+    Phase.RUNNING: ControllerState.RUNNING,
+    Phase.STOPPING: ControllerState.STOPPING,
+    Phase.STOPPED: ControllerState.STOPPING,
+    Phase.SAFE: ControllerState.FAULT,
+}
+"""CTRL_HEARTBEAT State of each phase (the DBC has no STOPPED: it is the end of STOPPING)."""
+
+
+class SafeCause(enum.Enum):
+    """Why the node entered SAFE."""
+
+    SIGNAL = "signal"  # SIGINT or SIGTERM
+    ENCODER_TIMEOUT = "encoder_timeout"
+    DRIVE_FAULT = "drive_fault"
+    E2E_BURST = "e2e_burst"
+    ESTOP = "estop"  # another node raised one
+    START_TIMEOUT = "start_timeout"  # no ENC_POS at all
+    ARM_TIMEOUT = "arm_timeout"
+    PEER_EXIT = "peer_exit"  # the emulator process died before its first frame
+    BUS_ERROR = "bus_error"  # a send failed
+
+
+@dataclass(frozen=True)
+class Safe:
+    """The SAFE entry: its cause, a one-line detail for a person, and when (shell clock)."""
+
+    cause: SafeCause
+    detail: str
+    t: float
+
+    def __str__(self) -> str:
+        return self.detail
+
+
+@dataclass(frozen=True)
+class SupervisorOptions:
+    """The node's timing rules (docs/design.md §4.5); times in seconds."""
+
+    duration_s: float  # run time in RUNNING (reference time)
+    ramp_s: float = 0.2  # preload ramp while the brake holds
+    settle_s: float = 0.1  # hold after the ramp
+    encoder_timeout_periods: float = 3.0
+    start_timeout_s: float = 10.0  # the first ENC_POS must come within this
+    arm_timeout_s: float = 10.0  # drives ARMED this long after the first ENC_POS
+    safe_window_s: float = 0.05  # drives must confirm the disarm within this
+    heartbeat_period_s: float = 0.1
+    stop_cycles: int = 3  # DISABLE cycles of STOPPING
+
+
+class Frame(NamedTuple):
+    """A frame to send: standard 11-bit ID and payload."""
+
+    frame_id: int
+    data: bytes
+
+
+class PhaseChange(NamedTuple):
+    t: float
+    old: Phase
+    new: Phase
+
+
+NO_READING = -(2**63)
+"""``CycleRecord.counts`` of a cycle without a valid encoder reading."""
+
+
+class CycleRecord(NamedTuple):
+    """What one RUNNING control cycle computed (the shell adds its times)."""
+
+    k: int  # cycle index since RUNNING: reference time k T
+    counts: int  # the reading used, or NO_READING
+    u: float
+    tau1: float
+    tau2: float
+    disturbance: float
+
+
+class Output(NamedTuple):
+    """What to send now, in order: ``commands`` (DRV1_CMD, DRV2_CMD) first, then ``frames``.
+
+    ``cycle`` is set when a RUNNING control cycle ran; ``changes`` lists the
+    phase changes this event caused.
+    """
+
+    commands: tuple[Frame, Frame] | None = None
+    frames: tuple[Frame, ...] = ()
+    cycle: CycleRecord | None = None
+    changes: tuple[PhaseChange, ...] = ()
+
+
+NOTHING = Output()
+
+
+class _Pending:
+    """Frames and phase changes gathered while one event is handled."""
+
+    __slots__ = ("changes", "commands", "cycle", "frames")
+
+    def __init__(self) -> None:
+        self.commands: tuple[Frame, Frame] | None = None
+        self.frames: list[Frame] = []
+        self.cycle: CycleRecord | None = None
+        self.changes: list[PhaseChange] = []
+
+    def output(self) -> Output:
+        if self.commands is None and not self.frames and not self.changes:
+            return NOTHING
+        return Output(self.commands, tuple(self.frames), self.cycle, tuple(self.changes))
+
+
+class Supervisor:
+    """The controller node in shell-clock time: phases, SAFE, coasting, heartbeats."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        options: SupervisorOptions,
+        controller: Controller | None = None,
+        codec: Codec | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.options = options
+        codec = codec or Codec.load()
+        self.controller = controller or build_controller(scenario)
+        self.period = scenario.period_s
+        self.dual = scenario.controller.drive == "dual"
+        self.bias = scenario.controller.bias_nm if self.dual else 0.0
+        self._mode2 = DriveMode.TORQUE if self.dual else DriveMode.DISABLE
+        self.encoder_timeout_s = options.encoder_timeout_periods * self.period
+        self._e2e = scenario.protocol
+        self.rx = codec.receiver("CTRL", max_counter_jump=scenario.protocol.max_counter_jump)
+        self._unpack_enc = self.rx.unpacker("ENC_POS")
+        self._enc_counter = codec.counter_reader("ENC_POS")
+        self._pack1 = codec.encoder("DRV1_CMD", saturate=True).pack
+        self._pack2 = codec.encoder("DRV2_CMD", saturate=True).pack
+        self._hb = codec.encoder("CTRL_HEARTBEAT")
+        self._estop = codec.encoder("ESTOP")
+        self.cmd_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
+        self._dispatch = {
+            codec.frame_id("ENC_POS"): self._encoder_frame,
+            codec.frame_id("DRV1_STATUS"): self._status1,
+            codec.frame_id("DRV2_STATUS"): self._status2,
+            codec.frame_id("ESTOP"): self._estop_frame,
+        }
+        self.ids = tuple(self._dispatch)
+        self._ramp_cycles = max(1, round(options.ramp_s / self.period))
+        self._settle_cycles = round(options.settle_s / self.period)
+        self._hb_cycles = max(1, round(options.heartbeat_period_s / self.period))
+
+        self.phase = Phase.INIT
+        self.safe: Safe | None = None
+        self.done = False  # the run is over (STOPPED, or SAFE complete)
+        self.drive_state = [DriveState.BOOT, DriveState.BOOT]
+        self.drive_fault = [DriveFault.NONE, DriveFault.NONE]
+        self.drive_seen = [False, False]
+        self.lost_frames = 0
+        self.sequence_gaps = 0
+        self.estop_sent = False
+        self.started_at: float | None = None
+        self.first_encoder_at: float | None = None
+        self.last_encoder_at: float | None = None
+        self._rejects: deque[float] = deque()
+        self._last_counter: int | None = None
+        self._k_enc = 0  # encoder frames since the start (heartbeat schedule)
+        self._k_run = 0  # cycles since RUNNING
+        self._armed_k = 0  # cycles since both drives reported ARMED (READY)
+        self._stop_k = 0  # DISABLE cycles in STOPPING
+        self._last_hb = -math.inf
+        self._last_disarm = -math.inf
+        self._p = _Pending()
+
+    # ------------------------------------------------------------------ events
+
+    def start(self, t: float) -> Output:
+        """The node is on the bus: announce INIT."""
+        p = self._begin()
+        self.started_at = t
+        self._heartbeat(t)
+        return p.output()
+
+    def on_frame(self, t: float, frame_id: int, data: bytes | bytearray) -> Output:
+        """A frame read from the bus at ``t``; IDs that are not ours are ignored."""
+        handler = self._dispatch.get(frame_id)
+        if handler is None:
+            return NOTHING
+        p = self._begin()
+        handler(t, data)
+        return p.output()
+
+    def on_encoder(self, t: float, data: bytes | bytearray) -> Output:
+        p = self._begin()
+        self._encoder_frame(t, data)
+        return p.output()
+
+    def on_status(self, t: float, drive: int, data: bytes | bytearray) -> Output:
+        """DRV1_STATUS (``drive`` 1) or DRV2_STATUS (2)."""
+        p = self._begin()
+        self._status(t, drive - 1, data)
+        return p.output()
+
+    def on_estop(self, t: float, data: bytes | bytearray) -> Output:
+        p = self._begin()
+        self._estop_frame(t, data)
+        return p.output()
+
+    def on_signal(self, t: float, name: str) -> Output:
+        """SIGINT / SIGTERM: a clean run that is already stopping just finishes."""
+        p = self._begin()
+        if self.phase not in (Phase.SAFE, Phase.STOPPING, Phase.STOPPED):
+            self._enter_safe(t, SafeCause.SIGNAL, f"stopped by {name}")
+        return p.output()
+
+    def on_peer_exit(self, t: float, what: str) -> Output:
+        """The process playing the rig is gone (before its first frame)."""
+        p = self._begin()
+        self._enter_safe(t, SafeCause.PEER_EXIT, what)
+        return p.output()
+
+    def on_send_error(self, t: float, error: Exception) -> Output:
+        """A send failed: the drives may not get their commands."""
+        p = self._begin()
+        self._enter_safe(t, SafeCause.BUS_ERROR, f"bus send failed: {error}")
+        return p.output()
+
+    def on_timer(self, t: float, *, bus_idle: bool = False) -> Output:
+        """Time-driven rules, at every wake-up of the shell.
+
+        ``bus_idle``: the bus had nothing queued until ``t``. The encoder timeout
+        is declared only then: a frame that waited in our queue while this
+        process was not scheduled is late, not missing.
+        """
+        p = self._begin()
+        opt = self.options
+        if self.phase is Phase.SAFE:
+            self._safe_timer(t)
+            return p.output()
+        if self.phase is Phase.STOPPED:
+            return p.output()
+        if t - self._last_hb >= 2.0 * opt.heartbeat_period_s:
+            self._heartbeat(t)  # while no encoder frames come
+        last = self.last_encoder_at
+        if last is None:
+            if self.started_at is not None and t - self.started_at > opt.start_timeout_s:
+                self._enter_safe(
+                    t,
+                    SafeCause.START_TIMEOUT,
+                    f"no ENC_POS frame within {opt.start_timeout_s:g} s: "
+                    "is the emulator or rig on this bus?",
+                )
+            return p.output()
+        first = self.first_encoder_at
+        if (
+            self.phase in (Phase.INIT, Phase.READY)
+            and first is not None
+            and t - first > opt.arm_timeout_s
+        ):
+            states = ", ".join(
+                f"DRV{i + 1} {s.name if self.drive_seen[i] else 'silent'}"
+                for i, s in enumerate(self.drive_state)
+            )
+            self._enter_safe(
+                t,
+                SafeCause.ARM_TIMEOUT,
+                f"drives not armed within {opt.arm_timeout_s:g} s of the first encoder frame "
+                f"({states})",
+            )
+        elif bus_idle and self.phase is not Phase.INIT and t - last > self.encoder_timeout_s:
+            self._enter_safe(
+                t,
+                SafeCause.ENCODER_TIMEOUT,
+                f"encoder timeout: no valid ENC_POS for {(t - last) * 1e3:.1f} ms "
+                f"({opt.encoder_timeout_periods:g} periods)",
+            )
+        return p.output()
+
+    def deadline(self) -> float:
+        """The latest shell time at which :meth:`on_timer` must run next."""
+        opt = self.options
+        if self.phase is Phase.SAFE:
+            assert self.safe is not None
+            return min(self._last_disarm + self.period, self.safe.t + opt.safe_window_s)
+        due = self._last_hb + 2.0 * opt.heartbeat_period_s
+        last = self.last_encoder_at
+        if last is None:
+            if self.started_at is not None:
+                due = min(due, self.started_at + opt.start_timeout_s + 1e-4)
+            return due
+        due = min(due, last + self.encoder_timeout_s + 1e-4)
+        if self.phase in (Phase.INIT, Phase.READY) and self.first_encoder_at is not None:
+            due = min(due, self.first_encoder_at + opt.arm_timeout_s + 1e-4)
+        return due
+
+    @property
+    def awaiting_encoder(self) -> bool:
+        """No ENC_POS frame yet (the shell then watches that its peer still lives)."""
+        return self.last_encoder_at is None and self.phase is not Phase.SAFE
+
+    # ---------------------------------------------------------------- handlers
+
+    def _begin(self) -> _Pending:
+        self._p = _Pending()
+        return self._p
+
+    def _encoder_frame(self, t: float, data: bytes | bytearray) -> None:
+        try:
+            counts, _vel, _status = self._unpack_enc(data)
+        except FrameError as exc:
+            self._reject(t, "ENC_POS", exc)
+            lost = self._frames_lost(data) if isinstance(exc, CounterJumpError) else 0
+            self._encoder_tick(t)
+            if self.phase is not Phase.SAFE:
+                self._cycle(t, None, lost)
+            return
+        lost = self._frames_lost(data)
+        self._encoder_tick(t)
+        if self.phase is not Phase.SAFE:
+            self._cycle(t, counts, lost)
+
+    def _status1(self, t: float, data: bytes | bytearray) -> None:
+        self._status(t, 0, data)
+
+    def _status2(self, t: float, data: bytes | bytearray) -> None:
+        self._status(t, 1, data)
+
+    def _status(self, t: float, index: int, data: bytes | bytearray) -> None:
+        name = f"DRV{index + 1}_STATUS"
+        try:
+            state, fault, _torque, _vel = self.rx.unpacker(name)(data)
+        except FrameError as exc:
+            self._reject(t, name, exc)
+            return
+        self.drive_state[index] = DriveState(state)
+        self.drive_fault[index] = DriveFault(fault)
+        self.drive_seen[index] = True
+        if self.drive_state[index] is DriveState.FAULT and self.phase in (
+            Phase.READY,
+            Phase.RUNNING,
+        ):
+            self._enter_safe(
+                t, SafeCause.DRIVE_FAULT, f"DRV{index + 1} FAULT ({fault_names(fault)})"
+            )
+
+    def _estop_frame(self, t: float, data: bytes | bytearray) -> None:
+        try:
+            source, reason = self.rx.unpacker("ESTOP")(data)
+        except FrameError as exc:
+            self._reject(t, "ESTOP", exc)
+            return
+        if source != Node.CTRL:
+            self._enter_safe(
+                t,
+                SafeCause.ESTOP,
+                f"ESTOP from {Node(source).name} ({EstopReason(reason).name})",
+            )
+
+    def _reject(self, t: float, name: str, exc: FrameError) -> None:
+        window = self._e2e.e2e_window_s
+        rejects = self._rejects
+        rejects.append(t)
+        while rejects and rejects[0] < t - window:
+            rejects.popleft()
+        if len(rejects) >= self._e2e.e2e_burst and self.phase is not Phase.SAFE:
+            self._enter_safe(
+                t,
+                SafeCause.E2E_BURST,
+                f"E2E error burst: {len(rejects)} rejected frames within "
+                f"{window * 1e3:.0f} ms (last: {type(exc).__name__} on {name})",
+            )
+
+    # ------------------------------------------------------------------ cycles
+
+    def _cycle(self, t: float, counts: int | None, lost: int) -> None:
+        """One encoder frame: the commands of the phase, then the heartbeat if due."""
+        ph = self.phase
+        if ph is Phase.RUNNING:
+            self._control(t, counts, lost)
+        elif ph is Phase.INIT:
+            self._commands(0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
+            ready = (DriveState.IDLE, DriveState.ARMED)
+            s1, s2 = self.drive_state
+            if s1 in ready and (not self.dual or s2 in ready):
+                self._set_phase(t, Phase.READY)
+                self._armed_k = 0
+        elif ph is Phase.READY:
+            s1, s2 = self.drive_state
+            armed = s1 is DriveState.ARMED and (not self.dual or s2 is DriveState.ARMED)
+            if not armed:  # enable with zero torque; the ramp starts once both are ARMED
+                self._commands(0.0, 0.0, DriveMode.TORQUE, self._mode2)
+            else:
+                self._armed_k += 1
+                b = self.bias * min(1.0, self._armed_k / self._ramp_cycles)
+                self._commands(b, b if self.dual else 0.0, DriveMode.TORQUE, self._mode2)
+                if self._armed_k >= self._ramp_cycles + self._settle_cycles:
+                    self._set_phase(t, Phase.RUNNING)
+                    self._k_run = 0
+        elif ph is Phase.STOPPING:
+            self._commands(0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
+            self._stop_k += 1
+            if self._stop_k >= self.options.stop_cycles:
+                self._set_phase(t, Phase.STOPPED)
+                self.done = True
+        if self._k_enc % self._hb_cycles == 0 and self.phase not in (Phase.SAFE, Phase.STOPPED):
+            self._heartbeat(t)
+
+    def _control(self, t: float, counts: int | None, lost: int) -> None:
+        ctrl = self.controller
+        period = self.period
+        for _ in range(lost):  # frames that never came: the drives held the command
+            ctrl.coast(self._k_run * period)
+            self._k_run += 1
+        k = self._k_run
+        tref = k * period
+        tau1, tau2 = ctrl.step(tref, counts)
+        self._commands(tau1, tau2, DriveMode.TORQUE, self._mode2)
+        self._p.cycle = CycleRecord(
+            k, NO_READING if counts is None else counts, ctrl.u, tau1, tau2, ctrl.disturbance
+        )
+        self._k_run = k + 1
+        if tref + period >= self.options.duration_s - 1e-9:
+            self._set_phase(t, Phase.STOPPING)
+            self._stop_k = 0
+
+    def _encoder_tick(self, t: float) -> None:
+        if self.first_encoder_at is None:
+            self.first_encoder_at = t
+        self.last_encoder_at = t
+        self._k_enc += 1
+
+    def _frames_lost(self, data: bytes | bytearray) -> int:
+        """ENC_POS frames lost before this one (its CRC checked), from the alive counter."""
+        counter = self._enc_counter(data)
+        last = self._last_counter
+        self._last_counter = counter
+        if last is None:
+            return 0
+        lost = max(0, (counter - last) % 16 - 1)
+        if lost:
+            self.sequence_gaps += 1
+            self.lost_frames += lost
+        return lost
+
+    # ----------------------------------------------------------------- writing
+
+    def _commands(self, tau1: float, tau2: float, mode1: DriveMode, mode2: DriveMode) -> None:
+        ids = self.cmd_ids
+        self._p.commands = (
+            Frame(ids[0], self._pack1(tau1, mode1)),
+            Frame(ids[1], self._pack2(tau2, mode2)),
+        )
+
+    def _heartbeat(self, t: float) -> None:
+        self._p.frames.append(
+            Frame(self._hb.frame_id, self._hb.pack(int(HEARTBEAT_STATE[self.phase])))
+        )
+        self._last_hb = t
+
+    def _set_phase(self, t: float, phase: Phase) -> None:
+        if phase is self.phase:
+            return
+        log.info("phase %s -> %s", self.phase.value, phase.value)
+        self._p.changes.append(PhaseChange(t, self.phase, phase))
+        self.phase = phase
+        if phase is not Phase.SAFE:
+            self._heartbeat(t)
+
+    # -------------------------------------------------------------------- SAFE
+
+    def _enter_safe(self, t: float, cause: SafeCause, detail: str) -> None:
+        """Torques to zero and drives disabled now; the rest follows on the timer."""
+        if self.phase is Phase.SAFE:
+            return
+        if self.safe is None:
+            self.safe = Safe(cause, detail, t)
+        log.error("SAFE: %s", detail)
+        self._set_phase(t, Phase.SAFE)
+        self.done = False
+        self._disarm(t)
+
+    def _disarm(self, t: float) -> None:
+        self._commands(0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
+        self._p.frames.append(Frame(self._hb.frame_id, self._hb.pack(int(ControllerState.FAULT))))
+        self._last_disarm = t
+
+    def _safe_timer(self, t: float) -> None:
+        """Repeat the disarm every period; ESTOP if unconfirmed at the window's end."""
+        assert self.safe is not None
+        if self.done:
+            return
+        if t >= self._last_disarm + self.period:
+            self._disarm(t)
+        if t - self.safe.t >= self.options.safe_window_s:
+            if not self.disarm_confirmed and not self.estop_sent:
+                log.error(
+                    "drives did not confirm the disarm within %.0f ms: ESTOP",
+                    self.options.safe_window_s * 1e3,
+                )
+                data = self._estop.pack(int(Node.CTRL), int(EstopReason.FAULT))
+                self._p.frames.append(Frame(self._estop.frame_id, data))
+                self.estop_sent = True
+            self.done = True
+
+    @property
+    def disarm_confirmed(self) -> bool:
+        """Every drive that spoke reports it is not ARMED (and one spoke at all)."""
+        seen, state = self.drive_seen, self.drive_state
+        return any(seen) and all(not seen[i] or state[i] is not DriveState.ARMED for i in range(2))

@@ -1,0 +1,404 @@
+"""The controller node's pure core (dadhil.node.supervisor), fed frames by hand with explicit times.
+
+No bus, no clock, no processes: every SAFE cause, the ESTOP timing, coasting
+and the counter-jump rule, the heartbeat and the phase order, deterministic.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from dadhil.config import load_scenario
+from dadhil.node.supervisor import (
+    NO_READING,
+    NOTHING,
+    Output,
+    Phase,
+    SafeCause,
+    Supervisor,
+    SupervisorOptions,
+)
+from dadhil.protocol.codec import (
+    Codec,
+    ControllerState,
+    DriveFault,
+    DriveMode,
+    DriveState,
+    EstopReason,
+    Node,
+)
+from dadhil.protocol.encoder import quantize
+
+CODEC = Codec.load()
+SCENARIO = load_scenario("paper")
+T = SCENARIO.period_s
+COUNTS0 = quantize(SCENARIO.plant.initial_angle_rad, SCENARIO.encoder.counts_per_rev)
+
+
+class Rig:
+    """Plays the encoder and both drives: encodes their frames, decodes what the node sends."""
+
+    def __init__(self) -> None:
+        self.enc = CODEC.encoder("ENC_POS")
+        self.status = [CODEC.encoder("DRV1_STATUS"), CODEC.encoder("DRV2_STATUS")]
+        self.estop_tx = CODEC.encoder("ESTOP")
+        self._rx = CODEC.receiver(messages=["DRV1_CMD", "DRV2_CMD", "CTRL_HEARTBEAT", "ESTOP"])
+
+    def values(self, frame_id: int, data: bytes) -> tuple:
+        """A frame's values, CRC checked (the counter too: the test skips frames)."""
+        self._rx.reset()
+        return self._rx.unpack(frame_id, data)[1]
+
+    def encoder(self, counts: int = COUNTS0) -> bytes:
+        return self.enc.pack(counts, 0.0, 0)
+
+    def drive(self, index: int, state: DriveState, fault: int = 0) -> bytes:
+        return self.status[index - 1].pack(int(state), fault, 0.0, 0.0)
+
+    def estop(self, source: Node, reason: EstopReason = EstopReason.OPERATOR) -> bytes:
+        return self.estop_tx.pack(int(source), int(reason))
+
+    def commands(self, out: Output) -> tuple[tuple[float, DriveMode], tuple[float, DriveMode]]:
+        assert out.commands is not None, "no commands in this output"
+        (f1, d1), (f2, d2) = out.commands
+        (t1, m1), (t2, m2) = self.values(f1, d1), self.values(f2, d2)
+        return (t1, DriveMode(m1)), (t2, DriveMode(m2))
+
+    def heartbeats(self, out: Output) -> list[ControllerState]:
+        return [
+            ControllerState(self.values(f.frame_id, f.data)[0])
+            for f in out.frames
+            if f.frame_id == self.rx_id("CTRL_HEARTBEAT")
+        ]
+
+    def estops(self, out: Output) -> list[tuple[int, int]]:
+        fid = self.rx_id("ESTOP")
+        return [tuple(self.values(f.frame_id, f.data)) for f in out.frames if f.frame_id == fid]
+
+    @staticmethod
+    def rx_id(name: str) -> int:
+        return CODEC.frame_id(name)
+
+
+def options(**changes: float) -> SupervisorOptions:
+    base = {"duration_s": 0.05, "ramp_s": 0.005, "settle_s": 0.002}
+    return SupervisorOptions(**{**base, **changes})  # type: ignore[arg-type]
+
+
+def corrupt(data: bytes) -> bytes:
+    bad = bytearray(data)
+    bad[0] ^= 0x01  # payload changed, CRC (byte 7) not: a CrcError
+    return bytes(bad)
+
+
+class Bench:
+    """A supervisor with a rig beside it and a clock the test moves by hand."""
+
+    def __init__(self, **opts: float) -> None:
+        self.sup = Supervisor(SCENARIO, options(**opts), codec=CODEC)
+        self.rig = Rig()
+        self.t = 0.0
+        self.outputs: list[Output] = [self.sup.start(self.t)]
+
+    def tick(self, data: bytes | None = None, dt: float = T) -> Output:
+        """One encoder period: the time moves, an ENC_POS frame (or ``data``) arrives."""
+        self.t += dt
+        out = self.sup.on_encoder(self.t, self.rig.encoder() if data is None else data)
+        self.outputs.append(out)
+        return out
+
+    def status(self, s1: DriveState, s2: DriveState, fault: int = 0) -> None:
+        for i, s in ((1, s1), (2, s2)):
+            self.outputs.append(self.sup.on_status(self.t, i, self.rig.drive(i, s, fault)))
+
+    def to_running(self) -> None:
+        self.tick()
+        self.status(DriveState.IDLE, DriveState.IDLE)
+        self.tick()  # INIT -> READY
+        assert self.sup.phase is Phase.READY
+        self.status(DriveState.ARMED, DriveState.ARMED)
+        while self.sup.phase is Phase.READY:
+            self.tick()
+        assert self.sup.phase is Phase.RUNNING
+
+
+def test_phase_order_of_a_clean_run():
+    b = Bench()
+    rig = b.rig
+    assert rig.heartbeats(b.outputs[0]) == [ControllerState.INIT]
+    out = b.tick()
+    assert rig.commands(out) == ((0.0, DriveMode.DISABLE), (0.0, DriveMode.DISABLE))
+    b.status(DriveState.BOOT, DriveState.BOOT)
+    assert b.tick().changes == ()  # still booting: INIT
+    b.status(DriveState.IDLE, DriveState.IDLE)
+    out = b.tick()
+    assert [(c.old, c.new) for c in out.changes] == [(Phase.INIT, Phase.READY)]
+    assert rig.heartbeats(out) == [ControllerState.READY]  # after the commands
+    out = b.tick()  # READY, drives not yet ARMED: enable with zero torque
+    assert rig.commands(out) == ((0.0, DriveMode.TORQUE), (0.0, DriveMode.TORQUE))
+    b.status(DriveState.ARMED, DriveState.ARMED)
+    ramp = round(0.005 / T)
+    bias = SCENARIO.controller.bias_nm
+    for k in range(1, ramp + 1):  # the preload ramps in against the brake
+        (t1, _), (t2, _) = rig.commands(b.tick())
+        assert t1 == pytest.approx(bias * k / ramp, abs=1e-4)
+        assert t2 == pytest.approx(t1)
+    b.tick()
+    out = b.tick()  # the end of the 2 ms settle
+    assert [c.new for c in out.changes] == [Phase.RUNNING]
+    assert rig.heartbeats(out) == [ControllerState.RUNNING]
+    ks = []
+    while b.sup.phase is Phase.RUNNING:
+        out = b.tick()
+        assert out.cycle is not None
+        ks.append(out.cycle.k)
+    assert ks == list(range(50))  # duration 50 ms at 1 kHz: cycle k at t = k T
+    assert rig.heartbeats(out) == [ControllerState.STOPPING]
+    for _ in range(3):
+        assert not b.sup.done
+        out = b.tick()
+        assert rig.commands(out) == ((0.0, DriveMode.DISABLE), (0.0, DriveMode.DISABLE))
+    assert b.sup.done and b.sup.phase is Phase.STOPPED and b.sup.safe is None
+    # Phase changes, in order, over the whole run.
+    changes = [c.new for o in b.outputs for c in o.changes]
+    assert changes == [Phase.READY, Phase.RUNNING, Phase.STOPPING, Phase.STOPPED]
+
+
+def test_single_drive_keeps_drive_2_disabled():
+    sc = SCENARIO.with_controller(drive="single")
+    sup = Supervisor(sc, options(), codec=CODEC)
+    rig = Rig()
+    sup.start(0.0)
+    sup.on_status(0.0, 1, rig.drive(1, DriveState.IDLE))  # DRV2 silent: not needed
+    sup.on_encoder(T, rig.encoder())
+    assert sup.phase is Phase.READY
+    sup.on_status(T, 1, rig.drive(1, DriveState.ARMED))
+    (_, m1), (t2, m2) = rig.commands(sup.on_encoder(2 * T, rig.encoder()))
+    assert (m1, m2, t2) == (DriveMode.TORQUE, DriveMode.DISABLE, 0.0)
+
+
+def test_encoder_timeout_only_when_the_bus_was_idle():
+    b = Bench()
+    b.to_running()
+    last = b.t
+    limit = 3 * T
+    # A wake-up with frames still queued is no evidence of a dead encoder.
+    assert b.sup.on_timer(last + 10 * limit, bus_idle=False).commands is None
+    assert b.sup.phase is Phase.RUNNING
+    b.sup.on_timer(last + limit * 0.99, bus_idle=True)
+    assert b.sup.phase is Phase.RUNNING
+    out = b.sup.on_timer(last + limit * 1.01, bus_idle=True)
+    assert b.sup.phase is Phase.SAFE
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_TIMEOUT
+    assert "encoder timeout" in b.sup.safe.detail
+    assert b.rig.commands(out) == ((0.0, DriveMode.DISABLE), (0.0, DriveMode.DISABLE))
+    assert b.rig.heartbeats(out) == [ControllerState.FAULT]
+
+
+def test_no_encoder_timeout_in_init():
+    b = Bench()
+    b.tick()
+    b.sup.on_timer(b.t + 1.0, bus_idle=True)
+    assert b.sup.phase is Phase.INIT
+
+
+def test_drive_fault_enters_safe_naming_the_drive_and_bit():
+    b = Bench()
+    b.to_running()
+    b.status(DriveState.ARMED, DriveState.FAULT, int(DriveFault.OVERTEMP))
+    assert b.sup.phase is Phase.SAFE
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.DRIVE_FAULT
+    assert b.sup.safe.detail == "DRV2 FAULT (OVERTEMP)"
+
+
+def test_drive_fault_while_initialising_waits_for_the_operator():
+    b = Bench()
+    b.tick()
+    b.status(DriveState.FAULT, DriveState.IDLE, int(DriveFault.HEARTBEAT))
+    assert b.sup.phase is Phase.INIT  # a latched fault from before: INIT keeps disabling
+
+
+def test_e2e_burst_of_five_within_100_ms_enters_safe():
+    b = Bench()
+    b.to_running()
+    for _ in range(4):
+        b.tick(corrupt(b.rig.encoder()))
+    assert b.sup.phase is Phase.RUNNING
+    assert b.sup.rx.stats.by_reason()["crc"] == 4
+    b.tick(corrupt(b.rig.encoder()))
+    assert b.sup.phase is Phase.SAFE
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.E2E_BURST
+    assert "5 rejected frames within 100 ms" in b.sup.safe.detail
+
+
+def test_rejected_frames_spread_out_are_counted_not_fatal():
+    b = Bench()
+    b.to_running()
+    for _ in range(10):
+        b.tick(corrupt(b.rig.encoder()))
+        for _ in range(30):
+            b.tick()
+    assert b.sup.phase is not Phase.SAFE
+    assert b.sup.rx.stats.by_reason()["crc"] == 10
+
+
+def test_safe_repeats_the_disarm_each_period_then_estops_at_50_ms():
+    b = Bench()
+    b.to_running()
+    out = b.sup.on_signal(b.t, "SIGTERM")
+    t0 = b.t
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.SIGNAL
+    assert b.sup.safe.detail == "stopped by SIGTERM"
+    assert out.commands is not None
+    # The encoder goes on; the node does not answer it with control any more.
+    assert b.tick().commands is None
+    resent = 0
+    t = t0
+    while t < t0 + 0.05 - 1e-9:
+        assert b.sup.deadline() <= t0 + 0.05
+        t = min(b.sup.deadline(), t0 + 0.0499)
+        out = b.sup.on_timer(t)
+        resent += out.commands is not None
+        assert b.rig.estops(out) == []
+        if t >= t0 + 0.0499:
+            break
+    assert 45 <= resent <= 50  # about one disarm per period
+    assert not b.sup.done
+    out = b.sup.on_timer(t0 + 0.05)  # drives still report ARMED
+    assert b.rig.estops(out) == [(int(Node.CTRL), int(EstopReason.FAULT))]
+    assert b.sup.estop_sent and b.sup.done
+
+
+def test_confirmed_disarm_ends_safe_without_estop():
+    b = Bench()
+    b.to_running()
+    b.sup.on_signal(b.t, "SIGINT")
+    t0 = b.t
+    b.status(DriveState.IDLE, DriveState.IDLE)
+    out = b.sup.on_timer(t0 + 0.05)
+    assert b.rig.estops(out) == [] and not b.sup.estop_sent
+    assert b.sup.done and b.sup.phase is Phase.SAFE
+
+
+def test_signal_while_stopping_lets_the_run_finish_clean():
+    b = Bench()
+    b.to_running()
+    while b.sup.phase is Phase.RUNNING:
+        b.tick()
+    b.sup.on_signal(b.t, "SIGINT")
+    assert b.sup.phase is Phase.STOPPING
+    for _ in range(3):
+        b.tick()
+    assert b.sup.phase is Phase.STOPPED and b.sup.safe is None
+
+
+def test_estop_from_another_node_enters_safe_ours_is_ignored():
+    b = Bench()
+    b.to_running()
+    b.sup.on_estop(b.t, b.rig.estop(Node.CTRL))
+    assert b.sup.phase is Phase.RUNNING
+    b.sup.on_estop(b.t, b.rig.estop(Node.EXTERNAL, EstopReason.OPERATOR))
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ESTOP
+    assert b.sup.safe.detail == "ESTOP from EXTERNAL (OPERATOR)"
+
+
+def test_lost_encoder_frames_are_coasted_through():
+    b = Bench()
+    b.to_running()
+    k0 = b.tick().cycle.k  # type: ignore[union-attr]
+    b.rig.encoder()
+    b.rig.encoder()  # two frames lost on the bus (counter steps by 3: accepted)
+    out = b.tick(dt=3 * T)
+    assert out.cycle is not None and out.cycle.k == k0 + 3
+    assert out.cycle.counts == COUNTS0
+    assert (b.sup.lost_frames, b.sup.sequence_gaps) == (2, 1)
+    assert b.sup.rx.stats.by_reason()["counter_jump"] == 0
+
+
+def test_counter_jump_beyond_the_limit_is_rejected_but_time_still_counted():
+    b = Bench()
+    b.to_running()
+    k0 = b.tick().cycle.k  # type: ignore[union-attr]
+    for _ in range(5):  # a jump of 6 > max_counter_jump 3
+        b.rig.encoder()
+    out = b.tick(dt=6 * T)
+    assert b.sup.rx.stats.by_reason()["counter_jump"] == 1
+    assert out.cycle is not None and out.cycle.k == k0 + 6
+    assert out.cycle.counts == NO_READING  # a predicted cycle: the reading is not trusted
+    assert (b.sup.lost_frames, b.sup.sequence_gaps) == (5, 1)  # one gap, counted once
+    assert b.tick().cycle.counts == COUNTS0  # type: ignore[union-attr]
+
+
+def test_heartbeat_every_100_encoder_frames_and_from_the_timer_when_silent():
+    b = Bench(duration_s=1.0)
+    b.to_running()
+    beats = []
+    for _ in range(300):
+        beats.append(bool(b.rig.heartbeats(b.tick())))
+    assert sum(beats) == 3  # one per 100 frames of plant time
+    last = b.t
+    assert b.sup.on_timer(last + 0.19).frames == ()
+    out = b.sup.on_timer(last + 0.21)  # 2 heartbeat periods without an encoder frame
+    # (the encoder timeout needs an idle bus: not declared on this wake-up)
+    assert b.rig.heartbeats(out) == [ControllerState.RUNNING]
+
+
+def test_start_timeout_and_arm_timeout():
+    b = Bench(start_timeout_s=2.0, arm_timeout_s=1.0)
+    assert b.sup.deadline() <= 2.0 + 1e-3
+    b.sup.on_timer(1.9, bus_idle=True)
+    assert b.sup.phase is Phase.INIT
+    b.sup.on_timer(2.01, bus_idle=True)
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.START_TIMEOUT
+
+    b = Bench(arm_timeout_s=1.0)
+    b.tick()
+    b.status(DriveState.IDLE, DriveState.IDLE)
+    b.tick()  # READY; the drives never arm
+    b.sup.on_timer(b.t + 1.01)
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ARM_TIMEOUT
+    assert "DRV1 IDLE, DRV2 IDLE" in b.sup.safe.detail
+
+
+def test_peer_exit_and_send_error_enter_safe_with_their_cause():
+    b = Bench()
+    assert b.sup.awaiting_encoder
+    b.sup.on_peer_exit(0.5, "the emulator process exited before its first frame")
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.PEER_EXIT
+    b = Bench()
+    b.to_running()
+    out = b.sup.on_send_error(b.t, OSError("queue full"))
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.BUS_ERROR
+    assert out.commands is not None  # the disarm is tried at once
+
+
+def test_first_cause_is_kept():
+    b = Bench()
+    b.to_running()
+    b.sup.on_estop(b.t, b.rig.estop(Node.DRV1, EstopReason.FAULT))
+    b.status(DriveState.FAULT, DriveState.FAULT, int(DriveFault.ESTOP))
+    b.sup.on_signal(b.t, "SIGINT")
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ESTOP
+
+
+def test_frames_that_are_not_ours_are_ignored():
+    b = Bench()
+    assert b.sup.on_frame(0.1, 0x7FF, b"\x00" * 8) is NOTHING
+    assert b.sup.on_frame(0.1, CODEC.frame_id("DRV1_CMD"), b"\x00" * 8) is NOTHING
+    assert b.sup.rx.stats.rejected == 0
+
+
+def test_same_events_give_the_same_frames():
+    def run() -> list[tuple[int, bytes]]:
+        b = Bench()
+        b.to_running()
+        for _ in range(20):
+            b.tick()
+        frames = []
+        for out in b.outputs:
+            frames += list(out.commands or ()) + list(out.frames)
+        return frames
+
+    first = run()
+    assert len(first) > 40  # or this test checks nothing
+    assert run() == first
