@@ -104,7 +104,8 @@ def test_frame_bits_dispatch() -> None:
 
 def test_control_cycle_budget_from_design() -> None:
     # one ENC_POS and two drive commands per cycle, 8-byte base frames, 1 kHz, 1 Mbit/s
-    assert 3 * frame_bits(8, worst_case_stuffing=False).total == 333  # docs/design.md §4.2: ~300 bits
+    # (docs/design.md §4.2: ~300 bits)
+    assert 3 * frame_bits(8, worst_case_stuffing=False).total == 333
     cycle = 3 * frame_bits(8).duration(1_000_000)
     assert cycle == pytest.approx(405e-6)
     assert bus_load(1000 * cycle, 1.0) == pytest.approx(0.405)
