@@ -178,6 +178,35 @@ class ProtocolConfig:
     e2e_window_s: float = _num(0.1, 0.001, 10.0)
 
 
+@dataclass(frozen=True)
+class LimitsConfig:
+    """What the controller node believes of its sensor, checked every RUNNING cycle.
+
+    A rig's encoder can fail in ways no CRC sees (stuck, offset, noisy). Each
+    rule below enters SAFE with its own cause (docs/design.md §4.5); the defaults
+    trip on none of the packaged scenarios, their ``[best]`` designs, 2 mrad of
+    encoder noise or the emulator's delay faults (tests/unit/test_limits.py).
+
+    * a reading that moves more than ``max_speed_rad_s`` allows in the periods
+      since the last one, plus ``jump_margin_rad`` (noise, quantization);
+    * an observer innovation (reading minus prediction) beyond
+      ``innovation_rad`` for ``innovation_s`` in a row;
+    * a reading that does not change for ``stuck_s`` while the commanded net
+      torque stays at or above ``stuck_torque_fraction`` of what the drives can give;
+    * a reading outside ``angle_limit_rad`` (the position envelope), or a
+      tracking error beyond ``tracking_error_rad``.
+    """
+
+    max_speed_rad_s: float = _num(20.0, 0.1, 1e4, lo_open=True)
+    jump_margin_rad: float = _num(0.02, 0.0, 1.0)
+    innovation_rad: float = _num(0.05, 0.0, 10.0, lo_open=True)
+    innovation_s: float = _num(0.02, 0.0, 10.0, lo_open=True)
+    stuck_s: float = _num(0.05, 0.0, 10.0, lo_open=True)
+    stuck_torque_fraction: float = _num(0.8, 0.0, 1.0, lo_open=True)
+    angle_limit_rad: float = _num(1.5, 0.0, 100.0, lo_open=True)
+    tracking_error_rad: float = _num(0.5, 0.0, 100.0, lo_open=True)
+
+
 FAULT_KINDS = (
     "drop",  # message, probability: each frame of the message lost with that probability
     "delay",  # message, delay_s (+ jitter_s uniform): frames sent late
@@ -234,6 +263,7 @@ class Scenario:
     source: str
     emulator: EmulatorConfig = EmulatorConfig()
     protocol: ProtocolConfig = ProtocolConfig()
+    limits: LimitsConfig = LimitsConfig()
     faults: tuple[FaultConfig, ...] = ()
 
     def with_controller(self, **changes: Any) -> Scenario:
@@ -293,6 +323,7 @@ _SECTIONS: dict[str, type] = {
     "controller": ControllerConfig,
     "emulator": EmulatorConfig,
     "protocol": ProtocolConfig,
+    "limits": LimitsConfig,
 }
 _TOP_KEYS = {"name", "description", "duration_s", "seed", "base", "disturbance", "best", "fault"}
 
@@ -465,6 +496,19 @@ def load_scenario(name_or_path: str) -> Scenario:
 def _check_consistency(s: Scenario) -> None:
     """Cross-field rules no single field can state."""
     c = s.controller
+    ref = s.reference
+    reach = abs(ref.offset_rad) + (abs(ref.amplitude_rad) if ref.kind != "constant" else 0.0)
+    envelope = s.limits.angle_limit_rad
+    if reach >= envelope:
+        raise ConfigError(
+            f"{s.source}: limits.angle_limit_rad = {envelope:g}: the reference reaches "
+            f"{reach:g} rad; the envelope must contain it"
+        )
+    if abs(s.plant.initial_angle_rad) >= envelope:
+        raise ConfigError(
+            f"{s.source}: limits.angle_limit_rad = {envelope:g}: the initial angle "
+            f"{s.plant.initial_angle_rad:g} rad is outside it"
+        )
     if c.drive == "dual" and c.bias_nm >= s.drive.torque_limit_nm:
         raise ConfigError(
             f"{s.source}: controller.bias_nm = {c.bias_nm:g}: must be below "

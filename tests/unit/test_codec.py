@@ -123,8 +123,21 @@ def _check_decode_matches(codec: Codec, name: str, data: st.DataObject) -> None:
     spec = codec.message(name)
     payload = bytearray(data.draw(st.binary(min_size=spec.length, max_size=spec.length)))
     payload[spec.crc_byte] = crc.e2e_crc(spec.frame_id, payload, spec.crc_byte)
-    ours = codec.receiver(messages=[name]).unpacker(name)(bytes(payload))
+    unpack = codec.receiver(messages=[name]).unpacker(name)
     ref = codec.database.decode_message(name, bytes(payload), decode_choices=False)
+    # cantools' own reading of the DBC ranges decides what a receiver must refuse.
+    signals = {s.name: s for s in codec.database.get_message_by_name(name).signals}
+    outside = [
+        f
+        for f in spec.fields
+        if (signals[f].minimum is not None and ref[f] < signals[f].minimum - 1e-9)
+        or (signals[f].maximum is not None and ref[f] > signals[f].maximum + 1e-9)
+    ]
+    if outside:
+        with pytest.raises(SignalValueError, match=outside[0]):
+            unpack(bytes(payload))
+        return
+    ours = unpack(bytes(payload))
     expected = tuple(ref[f] for f in spec.fields)
     assert ours == expected
     assert [type(v) for v in ours] == [type(v) for v in expected]
@@ -403,10 +416,16 @@ def test_unknown_enum_value_is_a_value_error(codec: Codec) -> None:
     frame[0] = 9  # no such DriveState
     frame[spec.crc_byte] = crc.e2e_crc(spec.frame_id, frame, spec.crc_byte)
     rx = codec.receiver("CTRL")
-    with pytest.raises(SignalValueError):
+    with pytest.raises(SignalValueError, match=r"State 9 outside \[0, 3\]"):
         rx.decode(spec.frame_id, bytes(frame))
+    # The fast path refuses it too: a value outside the DBC range is a protocol
+    # error like a bad CRC, whatever API reads the frame.
+    fast = codec.receiver("CTRL").unpacker("DRV1_STATUS")
+    with pytest.raises(SignalValueError):
+        fast(bytes(frame))
     assert rx.stats.value == 1
-    assert rx.stats.accepted == 1  # E2E was fine
+    assert rx.stats.accepted == 0
+    assert rx.stats.by_reason()["value"] == 1
 
 
 # ---------------------------------------------------------------- node-aware API
@@ -474,7 +493,7 @@ def test_fuzz_only_protocol_errors(codec: Codec) -> None:
     }, outcomes
     stats = rx.stats
     assert sum(outcomes.values()) == n
-    assert stats.accepted == outcomes["ok"] + outcomes["SignalValueError"]
+    assert stats.accepted == outcomes["ok"]
     assert stats.crc == outcomes["CrcError"]
     assert stats.dlc == outcomes["DlcError"]
     assert stats.stale == outcomes["StaleCounterError"]

@@ -6,6 +6,8 @@ and the counter-jump rule, the heartbeat and the phase order, deterministic.
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from dadhil.config import load_scenario
@@ -18,6 +20,7 @@ from dadhil.node.supervisor import (
     Supervisor,
     SupervisorOptions,
 )
+from dadhil.protocol import crc
 from dadhil.protocol.codec import (
     Codec,
     ControllerState,
@@ -30,7 +33,15 @@ from dadhil.protocol.codec import (
 from dadhil.protocol.encoder import quantize
 
 CODEC = Codec.load()
-SCENARIO = load_scenario("paper")
+# A rig that holds still where it starts, and a reference that asks for just that:
+# the readings the tests feed are then what a healthy rig would send.
+_PAPER = load_scenario("paper")
+SCENARIO = dataclasses.replace(
+    _PAPER,
+    reference=dataclasses.replace(
+        _PAPER.reference, kind="constant", offset_rad=_PAPER.plant.initial_angle_rad
+    ),
+)
 T = SCENARIO.period_s
 COUNTS0 = quantize(SCENARIO.plant.initial_angle_rad, SCENARIO.encoder.counts_per_rev)
 
@@ -402,3 +413,146 @@ def test_same_events_give_the_same_frames():
     first = run()
     assert len(first) > 40  # or this test checks nothing
     assert run() == first
+
+
+# ------------------------------------------------------------ hostile and broken input
+
+
+def forged(name: str, counter: int, **raw: int) -> bytes:
+    """A frame with chosen raw bytes and a correct counter and CRC (what a buggy or
+    hostile node can send: E2E is integrity, not authentication)."""
+    spec = CODEC.message(name)
+    data = bytearray(spec.length)
+    for byte, value in raw.items():
+        data[int(byte[1:])] = value
+    data[spec.counter.start // 8] |= counter << (spec.counter.start % 8)
+    data[spec.crc_byte] = crc.e2e_crc(spec.frame_id, data, spec.crc_byte)
+    return bytes(data)
+
+
+@pytest.mark.parametrize(
+    ("name", "raw"),
+    [("DRV1_STATUS", {"b0": 7}), ("ESTOP", {"b0": 9, "b1": 1}), ("ESTOP", {"b0": 0, "b1": 99})],
+)
+def test_a_value_outside_its_range_is_rejected_like_a_bad_crc(name, raw):
+    b = Bench()
+    b.to_running()
+    fid = CODEC.frame_id(name)
+    counter = b.rig.status[0].counter if name == "DRV1_STATUS" else 5  # the next one
+    out = b.sup.on_frame(b.t, fid, forged(name, counter, **raw))
+    assert out.commands is None and b.sup.phase is Phase.RUNNING  # no crash, no effect
+    assert b.sup.rx.stats.by_reason()["value"] == 1
+    for k in range(1, 5):  # ... and counted toward the E2E burst like any rejected frame
+        b.sup.on_frame(b.t + 0.001 * k, fid, forged(name, (counter + k) & 15, **raw))
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.E2E_BURST
+    assert "SignalValueError" in b.sup.safe.detail
+
+
+def test_rejected_encoder_frames_do_not_move_the_controllers_clock():
+    """3 bad ENC_POS per 100 ms for 3 s: the cycle count follows the valid frames only."""
+    b = Bench(duration_s=10.0)
+    b.to_running()
+    k_start = b.tick().cycle.k  # type: ignore[union-attr]
+    intruder = CODEC.encoder("ENC_POS")  # another node on the bus, its own counter
+    held = 0
+    for period in range(1, 3001):
+        out = b.tick()
+        assert out.cycle is not None and out.cycle.k == k_start + period
+        if period % 33 == 0:  # a corrupted or forged frame between two valid ones
+            bad = b.sup.on_encoder(b.t + 0.0004, corrupt(intruder.pack(COUNTS0 + 500, 0.0, 0)))
+            assert bad.cycle is None and bad.commands is not None  # the held commands
+            assert b.rig.commands(bad) == b.rig.commands(out)
+            held += 1
+    assert held == 90 and b.sup.phase is Phase.RUNNING
+    assert b.sup.rx.stats.by_reason()["crc"] == 90
+
+
+def test_a_corrupted_encoder_frame_in_place_of_a_valid_one_is_one_lost_period():
+    b = Bench()
+    b.to_running()
+    k0 = b.tick().cycle.k  # type: ignore[union-attr]
+    out = b.tick(corrupt(b.rig.encoder()))
+    assert out.cycle is None
+    out = b.tick()  # the counter stepped by 2: one period coasted, then this one
+    assert out.cycle is not None and out.cycle.k == k0 + 2
+
+
+def test_frames_on_the_bus_after_the_encoders_deadline_prove_it_silent():
+    """A flood of other frames never makes the bus idle: bus time decides."""
+    b = Bench()
+    b.to_running()
+    wall = 1000.0  # the bus's clock, unrelated to the shell's
+    b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=wall)
+    fid = CODEC.frame_id("DRV1_STATUS")
+    for k in range(1, 6):  # statuses every 0.5 ms: within 3 periods, nothing happens
+        status = b.rig.drive(1, DriveState.ARMED)
+        b.sup.on_frame(b.t + k * 5e-4, fid, status, wall + k * 5e-4)
+    assert b.sup.phase is Phase.RUNNING
+    b.sup.on_frame(b.t + 0.0031, fid, b.rig.drive(1, DriveState.ARMED), wall + 0.0031)
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_TIMEOUT
+    assert "of bus time" in b.sup.safe.detail
+
+
+def _follow(b: Bench, readings) -> None:
+    for theta in readings:
+        b.tick(b.rig.encoder(quantize(theta, SCENARIO.encoder.counts_per_rev)))
+        if b.sup.phase is Phase.SAFE:
+            return
+
+
+@pytest.mark.parametrize(
+    ("readings", "cause"),
+    [
+        ([0.1] * 5 + [3.1] * 5, SafeCause.ENCODER_JUMP),  # an encoder offset of 3 rad
+        ([0.1 + 0.0005 * k for k in range(2000)], SafeCause.TRACKING_ERROR),  # drifts off
+    ],
+)
+def test_implausible_readings_enter_safe_with_their_cause_and_estop_limit(readings, cause):
+    b = Bench(duration_s=10.0)
+    b.to_running()
+    _follow(b, readings)
+    assert b.sup.safe is not None and b.sup.safe.cause is cause, b.sup.safe
+    out = b.sup.on_timer(b.sup.safe.t + 0.05)  # the drives never confirmed
+    assert b.rig.estops(out) == [(int(Node.CTRL), int(EstopReason.LIMIT))]
+
+
+def test_a_stuck_encoder_while_tracking_a_sine_enters_safe():
+    sc = load_scenario("paper")  # r(t) = 0.5 sin(pi t): the reading must move
+    sup = Supervisor(sc, options(duration_s=10.0), codec=CODEC)
+    rig = Rig()
+    sup.start(0.0)
+    t = 0.0
+    for state in (DriveState.IDLE, DriveState.ARMED):
+        for i in (1, 2):
+            sup.on_status(t, i, rig.drive(i, state))
+        t += T
+        sup.on_encoder(t, rig.encoder())
+    for _ in range(20):
+        t += T
+        sup.on_encoder(t, rig.encoder())
+    assert sup.phase is Phase.RUNNING
+    for _ in range(2000):  # the reading holds at its start while r moves away
+        t += T
+        sup.on_encoder(t, rig.encoder())
+        if sup.safe is not None:
+            break
+    assert sup.safe is not None and sup.safe.cause in (
+        SafeCause.ENCODER_STUCK,
+        SafeCause.TRACKING_ERROR,
+    ), sup.safe
+    assert sup.safe.t < 1.0  # well before |e| grows far: today it ran away to 110 rad
+
+
+def test_an_exception_in_the_update_step_enters_safe_with_the_disarm():
+    b = Bench()
+    b.to_running()
+
+    def broken(t, counts):
+        raise ZeroDivisionError("division by zero in the update")
+
+    b.sup.controller.step = broken  # type: ignore[method-assign]
+    with pytest.raises(ZeroDivisionError):
+        b.tick()
+    out = b.sup.on_internal_error(b.t, ZeroDivisionError("division by zero in the update"))
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.INTERNAL_ERROR
+    assert b.rig.commands(out) == ((0.0, DriveMode.DISABLE), (0.0, DriveMode.DISABLE))

@@ -83,6 +83,7 @@ class Controller(Protocol):
     u: float
     disturbance: float
     error: float
+    innovation: float  # reading minus its prediction [rad] (0 without a reading or a model)
 
     def reset(self) -> None: ...
 
@@ -133,6 +134,7 @@ class RegulatorController:
         self._u_prev = 0.0
         self.disturbance = 0.0
         self.error = 0.0
+        self.innovation = 0.0
         self.kalman_converged_at: float | None = None
         if self.design.observer.kind == "kalman":
             self._kf = self._make_kalman()
@@ -213,8 +215,10 @@ class RegulatorController:
         """Fast path: z = z_pred + L (y - theta_pred), unrolled for 2 or 4 states."""
         z = self.z
         if y is None:
+            self.innovation = 0.0
             return z
         innov = y - z[0]
+        self.innovation = innov
         L = self._L
         if self._n == 4:
             return [
@@ -254,7 +258,10 @@ class RegulatorController:
             kf.x = np.array(self.z).reshape(-1, 1)
             kf.P = self._P_prior.copy()
         if y is not None:
+            self.innovation = y - float(kf.x[0, 0])
             kf.update(np.array([[y]]))
+        else:
+            self.innovation = 0.0
         return [float(v) for v in kf.x.ravel()]
 
     def _kalman_predict(self, t: float, u: float, measured: bool) -> None:
@@ -300,6 +307,7 @@ class PidController:
         self.u = 0.0
         self.disturbance = 0.0
         self.error = 0.0
+        self.innovation = 0.0  # no model, nothing predicted
 
     def coast(self, t: float) -> None:
         """A lost cycle: the PID has no model to predict with, so it keeps its state."""

@@ -52,6 +52,7 @@ from dadhil.protocol.encoder import counts_to_rad
 log = logging.getLogger("dadhil.node")
 
 SAFE_SEND_TIMEOUT_S = 0.01
+BUS_TIME_TOLERANCE_S = 2.0  # a frame's bus timestamp this far from our wall clock is not used
 
 
 @dataclass(frozen=True)
@@ -217,6 +218,10 @@ class ControlLoop:
     def run(self) -> LoopSummary:
         """Run to the end of the scenario or to SAFE; nothing recorded is lost."""
         clock = time.perf_counter
+        # Only our IDs reach recv: in the kernel on SocketCAN, in python-can elsewhere.
+        self.bus.set_filters(
+            [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.supervisor.ids]
+        )
         self._wall_offset = time.time() - clock()
         self._emit(self.supervisor.start(clock()))
         gc.collect()
@@ -235,11 +240,36 @@ class ControlLoop:
         return self.summary
 
     def _serve(self) -> None:
+        """Wake-ups until the supervisor is done; no exception leaves with the drives armed.
+
+        Whatever raises inside a wake-up (a bug in a cycle, a value nothing
+        checked) is handed to the supervisor, which enters SAFE and returns the
+        disarm; the loop then runs the SAFE window out as after any other cause.
+        A second error in SAFE sends the disarm directly and is raised.
+        """
+        sup = self.supervisor
+        errors = 0
+        while True:
+            try:
+                if self._serve_until_error():
+                    return
+            except can.CanError:
+                raise  # a send failure was handled in _emit; a recv failure ends the run
+            except Exception as exc:
+                errors += 1
+                log.error("error in the control loop, entering SAFE", exc_info=True)
+                if errors > 1:
+                    self._emit(sup.on_internal_error(time.perf_counter(), exc))
+                    raise
+                self._emit(sup.on_internal_error(time.perf_counter(), exc))
+
+    def _serve_until_error(self) -> bool:
         sup = self.supervisor
         bus = self.bus
         emit = self._emit
         clock = time.perf_counter
         peer_alive = self.peer_alive
+        offset = self._wall_offset
         idle = False
         while True:
             now = clock()
@@ -252,7 +282,7 @@ class ControlLoop:
             if out is not NOTHING:
                 emit(out)
             if sup.done:
-                return
+                return True
             wait = sup.deadline() - now
             if sup.awaiting_encoder:
                 wait = min(wait, 0.05)  # look after the peer meanwhile
@@ -262,9 +292,12 @@ class ControlLoop:
                 continue
             idle = False
             rx = clock()
-            out = sup.on_frame(rx, msg.arbitration_id, msg.data)
+            ts = msg.timestamp
+            # A bus timestamp is evidence of bus time only if it is in our wall clock.
+            bus_time = ts if abs(rx + offset - ts) < BUS_TIME_TOLERANCE_S else None
+            out = sup.on_frame(rx, msg.arbitration_id, msg.data, bus_time)
             if out is not NOTHING:
-                emit(out, rx, msg.timestamp)
+                emit(out, rx, ts)
 
     def _emit(self, out: Output, rx: float = 0.0, bus_ts: float = 0.0) -> None:
         """Send what the supervisor returned: commands first, then the other frames."""

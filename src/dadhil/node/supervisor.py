@@ -53,6 +53,7 @@ from typing import NamedTuple
 
 from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
+from dadhil.node.limits import LimitRule, SensorCheck
 from dadhil.protocol.codec import (
     Codec,
     ControllerState,
@@ -101,6 +102,22 @@ class SafeCause(enum.Enum):
     ARM_TIMEOUT = "arm_timeout"
     PEER_EXIT = "peer_exit"  # the emulator process died before its first frame
     BUS_ERROR = "bus_error"  # a send failed
+    INTERNAL_ERROR = "internal_error"  # an exception inside a cycle (a bug): never armed on
+    # The sensor and envelope rules of dadhil.node.limits (ESTOP reason LIMIT):
+    ENCODER_JUMP = "encoder_jump"
+    INNOVATION = "innovation"
+    ENCODER_STUCK = "encoder_stuck"
+    ENVELOPE = "envelope"
+    TRACKING_ERROR = "tracking_error"
+
+
+_LIMIT_CAUSE = {
+    LimitRule.JUMP: SafeCause.ENCODER_JUMP,
+    LimitRule.INNOVATION: SafeCause.INNOVATION,
+    LimitRule.STUCK: SafeCause.ENCODER_STUCK,
+    LimitRule.ENVELOPE: SafeCause.ENVELOPE,
+    LimitRule.TRACKING: SafeCause.TRACKING_ERROR,
+}
 
 
 @dataclass(frozen=True)
@@ -210,7 +227,7 @@ class Supervisor:
         self.bias = scenario.controller.bias_nm if self.dual else 0.0
         self._mode2 = DriveMode.TORQUE if self.dual else DriveMode.DISABLE
         self.encoder_timeout_s = options.encoder_timeout_periods * self.period
-        self._e2e = scenario.protocol
+        self._protocol = scenario.protocol
         self.rx = codec.receiver("CTRL", max_counter_jump=scenario.protocol.max_counter_jump)
         self._unpack_enc = self.rx.unpacker("ENC_POS")
         self._enc_counter = codec.counter_reader("ENC_POS")
@@ -226,6 +243,7 @@ class Supervisor:
             codec.frame_id("ESTOP"): self._estop_frame,
         }
         self.ids = tuple(self._dispatch)
+        """The standard IDs this node reads (the shell passes them to the bus as filters)."""
         self._ramp_cycles = max(1, round(options.ramp_s / self.period))
         self._settle_cycles = round(options.settle_s / self.period)
         self._hb_cycles = max(1, round(options.heartbeat_period_s / self.period))
@@ -242,6 +260,7 @@ class Supervisor:
         self.started_at: float | None = None
         self.first_encoder_at: float | None = None
         self.last_encoder_at: float | None = None
+        self.last_encoder_bus: float | None = None  # bus time of the last valid ENC_POS
         self._rejects: deque[float] = deque()
         self._last_counter: int | None = None
         self._k_enc = 0  # encoder frames since the start (heartbeat schedule)
@@ -250,6 +269,13 @@ class Supervisor:
         self._stop_k = 0  # DISABLE cycles in STOPPING
         self._last_hb = -math.inf
         self._last_disarm = -math.inf
+        self.sensor_check = SensorCheck(
+            scenario.limits,
+            self.period,
+            scenario.encoder.counts_per_rev,
+            self.controller.allocation.u_max,
+        )
+        self._held = (0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
         self._p = _Pending()
 
     # ------------------------------------------------------------------ events
@@ -261,18 +287,33 @@ class Supervisor:
         self._heartbeat(t)
         return p.output()
 
-    def on_frame(self, t: float, frame_id: int, data: bytes | bytearray) -> Output:
-        """A frame read from the bus at ``t``; IDs that are not ours are ignored."""
+    def on_frame(
+        self, t: float, frame_id: int, data: bytes | bytearray, bus_time: float | None = None
+    ) -> Output:
+        """A frame read from the bus at ``t``; IDs that are not ours are ignored.
+
+        ``bus_time``: when the frame was on the bus (its bus timestamp, any
+        clock, seconds), None when the interface gives none worth trusting. A
+        frame on the bus later than the encoder timeout after the last valid
+        ENC_POS proves the encoder silent, whatever is still queued: checked on
+        every frame, so a flood of other frames cannot hide it.
+        """
         handler = self._dispatch.get(frame_id)
         if handler is None:
             return NOTHING
         p = self._begin()
-        handler(t, data)
+        if bus_time is not None and self._bus_timeout(t, bus_time):
+            return p.output()
+        handler(t, data, bus_time)
         return p.output()
 
-    def on_encoder(self, t: float, data: bytes | bytearray) -> Output:
+    def on_encoder(
+        self, t: float, data: bytes | bytearray, bus_time: float | None = None
+    ) -> Output:
         p = self._begin()
-        self._encoder_frame(t, data)
+        if bus_time is not None and self._bus_timeout(t, bus_time):
+            return p.output()
+        self._encoder_frame(t, data, bus_time)
         return p.output()
 
     def on_status(self, t: float, drive: int, data: bytes | bytearray) -> Output:
@@ -283,7 +324,7 @@ class Supervisor:
 
     def on_estop(self, t: float, data: bytes | bytearray) -> Output:
         p = self._begin()
-        self._estop_frame(t, data)
+        self._estop_frame(t, data, None)
         return p.output()
 
     def on_signal(self, t: float, name: str) -> Output:
@@ -303,6 +344,20 @@ class Supervisor:
         """A send failed: the drives may not get their commands."""
         p = self._begin()
         self._enter_safe(t, SafeCause.BUS_ERROR, f"bus send failed: {error}")
+        return p.output()
+
+    def on_internal_error(self, t: float, error: BaseException) -> Output:
+        """An exception escaped an event (a bug, or a value nothing checked): SAFE now.
+
+        The node's state may be half-updated; SAFE needs none of it but the
+        drives' IDs, so the disarm still goes out.
+        """
+        p = self._begin()
+        detail = f"internal error: {type(error).__name__}: {error}"
+        if self.phase is Phase.SAFE:
+            self._disarm(t)  # once more; the shell stops on a second error
+        else:
+            self._enter_safe(t, SafeCause.INTERNAL_ERROR, detail)
         return p.output()
 
     def on_timer(self, t: float, *, bus_idle: bool = False) -> Output:
@@ -384,25 +439,58 @@ class Supervisor:
         self._p = _Pending()
         return self._p
 
-    def _encoder_frame(self, t: float, data: bytes | bytearray) -> None:
+    def _encoder_frame(self, t: float, data: bytes | bytearray, bus_time: float | None) -> None:
+        """One ENC_POS: a control cycle if it is valid.
+
+        Only time and the counters of CRC-checked frames say how many cycles
+        passed: a rejected frame (bad CRC or DLC, stale counter, a value out of
+        range) is answered with the commands held (the drives' command stream
+        and a lockstep peer must go on) without stepping the controller, so
+        forged or corrupted frames cannot move its clock ahead of the plant's.
+        A counter jump beyond the tolerance is a CRC-checked frame whose counter
+        says how many went missing: those are coasted through, and the cycle
+        is a prediction (the reading itself is not trusted).
+        """
         try:
             counts, _vel, _status = self._unpack_enc(data)
-        except FrameError as exc:
+        except CounterJumpError as exc:
             self._reject(t, "ENC_POS", exc)
-            lost = self._frames_lost(data) if isinstance(exc, CounterJumpError) else 0
-            self._encoder_tick(t)
+            lost = self._frames_lost(data)
+            self._encoder_tick(t, bus_time)
             if self.phase is not Phase.SAFE:
                 self._cycle(t, None, lost)
             return
+        except FrameError as exc:
+            self._reject(t, "ENC_POS", exc)
+            if self.phase not in (Phase.SAFE, Phase.STOPPED):
+                self._hold()
+            return
         lost = self._frames_lost(data)
-        self._encoder_tick(t)
+        self._encoder_tick(t, bus_time)
         if self.phase is not Phase.SAFE:
             self._cycle(t, counts, lost)
 
-    def _status1(self, t: float, data: bytes | bytearray) -> None:
+    def _bus_timeout(self, t: float, bus_time: float) -> bool:
+        """True (and SAFE) when ``bus_time`` is past the encoder's deadline."""
+        last = self.last_encoder_bus
+        if (
+            last is None
+            or bus_time - last <= self.encoder_timeout_s
+            or self.phase in (Phase.INIT, Phase.SAFE, Phase.STOPPED)
+        ):
+            return False
+        self._enter_safe(
+            t,
+            SafeCause.ENCODER_TIMEOUT,
+            f"encoder timeout: no valid ENC_POS for {(bus_time - last) * 1e3:.1f} ms of bus "
+            f"time ({self.options.encoder_timeout_periods:g} periods)",
+        )
+        return True
+
+    def _status1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
         self._status(t, 0, data)
 
-    def _status2(self, t: float, data: bytes | bytearray) -> None:
+    def _status2(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
         self._status(t, 1, data)
 
     def _status(self, t: float, index: int, data: bytes | bytearray) -> None:
@@ -423,7 +511,9 @@ class Supervisor:
                 t, SafeCause.DRIVE_FAULT, f"DRV{index + 1} FAULT ({fault_names(fault)})"
             )
 
-    def _estop_frame(self, t: float, data: bytes | bytearray) -> None:
+    def _estop_frame(
+        self, t: float, data: bytes | bytearray, _bus_time: float | None = None
+    ) -> None:
         try:
             source, reason = self.rx.unpacker("ESTOP")(data)
         except FrameError as exc:
@@ -437,12 +527,12 @@ class Supervisor:
             )
 
     def _reject(self, t: float, name: str, exc: FrameError) -> None:
-        window = self._e2e.e2e_window_s
+        window = self._protocol.e2e_window_s
         rejects = self._rejects
         rejects.append(t)
         while rejects and rejects[0] < t - window:
             rejects.popleft()
-        if len(rejects) >= self._e2e.e2e_burst and self.phase is not Phase.SAFE:
+        if len(rejects) >= self._protocol.e2e_burst and self.phase is not Phase.SAFE:
             self._enter_safe(
                 t,
                 SafeCause.E2E_BURST,
@@ -499,14 +589,21 @@ class Supervisor:
             k, NO_READING if counts is None else counts, ctrl.u, tau1, tau2, ctrl.disturbance
         )
         self._k_run = k + 1
+        breach = self.sensor_check.cycle(
+            counts, lost + 1, ctrl.u, ctrl.innovation, ctrl.reference(tref)[0]
+        )
+        if breach is not None:  # the commands above are replaced by the disarm
+            self._enter_safe(t, _LIMIT_CAUSE[breach.rule], breach.detail)
+            return
         if tref + period >= self.options.duration_s - 1e-9:
             self._set_phase(t, Phase.STOPPING)
             self._stop_k = 0
 
-    def _encoder_tick(self, t: float) -> None:
+    def _encoder_tick(self, t: float, bus_time: float | None) -> None:
         if self.first_encoder_at is None:
             self.first_encoder_at = t
         self.last_encoder_at = t
+        self.last_encoder_bus = bus_time
         self._k_enc += 1
 
     def _frames_lost(self, data: bytes | bytearray) -> int:
@@ -530,6 +627,11 @@ class Supervisor:
             Frame(ids[0], self._pack1(tau1, mode1)),
             Frame(ids[1], self._pack2(tau2, mode2)),
         )
+        self._held = (tau1, tau2, mode1, mode2)
+
+    def _hold(self) -> None:
+        """The last commands again (fresh counters): a period without a control step."""
+        self._commands(*self._held)
 
     def _heartbeat(self, t: float) -> None:
         self._p.frames.append(
@@ -571,16 +673,23 @@ class Supervisor:
             return
         if t >= self._last_disarm + self.period:
             self._disarm(t)
-        if t - self.safe.t >= self.options.safe_window_s:
+        if t - self.safe.t >= self.options.safe_window_s - 1e-9:
             if not self.disarm_confirmed and not self.estop_sent:
                 log.error(
                     "drives did not confirm the disarm within %.0f ms: ESTOP",
                     self.options.safe_window_s * 1e3,
                 )
-                data = self._estop.pack(int(Node.CTRL), int(EstopReason.FAULT))
+                data = self._estop.pack(int(Node.CTRL), int(self.estop_reason))
                 self._p.frames.append(Frame(self._estop.frame_id, data))
                 self.estop_sent = True
             self.done = True
+
+    @property
+    def estop_reason(self) -> EstopReason:
+        """LIMIT after a sensor or envelope rule, FAULT after anything else."""
+        if self.safe is not None and self.safe.cause in _LIMIT_CAUSE.values():
+            return EstopReason.LIMIT
+        return EstopReason.FAULT
 
     @property
     def disarm_confirmed(self) -> bool:

@@ -610,6 +610,14 @@ def _generate_packer(
     return pack, get_counter, set_counter, source
 
 
+def _raw_bounds(sig: SignalSpec) -> tuple[int, int]:
+    """The raw values whose physical value is inside the signal's DBC range."""
+    a = (sig.minimum - sig.offset) / sig.scale
+    b = (sig.maximum - sig.offset) / sig.scale
+    lo, hi = min(a, b), max(a, b)
+    return max(sig.raw_min, math.ceil(lo - 1e-9)), min(sig.raw_max, math.floor(hi + 1e-9))
+
+
 def _generate_unpacker(
     spec: MessageSpec, max_jump: int
 ) -> tuple[
@@ -627,6 +635,7 @@ def _generate_unpacker(
         "_CrcError": CrcError,
         "_StaleCounterError": StaleCounterError,
         "_CounterJumpError": CounterJumpError,
+        "_SignalValueError": SignalValueError,
     }
     crc_inputs: list[str | None] = [f"data[{j}]" for j in range(spec.length) if j != spec.crc_byte]
     crc_expr = _crc_expression(spec.frame_id, crc_inputs, namespace)
@@ -654,14 +663,29 @@ def _generate_unpacker(
         namespace["_unpack"] = struct.Struct(fmt).unpack_from
         struct_line = f"        {', '.join(names)}, = _unpack(data)"
     values = []
+    # A signal whose DBC range is narrower than its raw field (State [0|3] in 8 bits)
+    # can carry a value no sender may send: rejected like a bad CRC, after the
+    # counter (the frame did come from its sender), counted as "value".
+    range_checks: list[str] = []
     for name in spec.fields:
         sig = spec.signals[name]
         raw = raw_of.get(name) or _raw_from_data(sig)
+        lo, hi = _raw_bounds(sig)
+        if lo > sig.raw_min or hi < sig.raw_max:
+            var = f"q{len(range_checks)}"
+            range_checks += [
+                f"        {var} = {raw}",
+                f"        if not {lo} <= {var} <= {hi}:",
+                "            n_value += 1",
+                f'            raise _SignalValueError(_name, _fid, f"{name} {{{var}}} outside '
+                f'[{lo}, {hi}]")',
+            ]
+            raw = var
         values.append(_physical(sig, raw))
 
     length = spec.length
     check = [
-        "        nonlocal n_ok, n_dlc, n_crc, n_stale, n_jump"
+        "        nonlocal n_ok, n_dlc, n_crc, n_stale, n_jump, n_value"
         + ("" if spec.per_source_e2e else ", last"),
         f"        if len(data) != {length}:",
         "            n_dlc += 1",
@@ -694,26 +718,26 @@ def _generate_unpacker(
         f'                m = f"counter jumped {{p}} -> {{c}} (max step {max_jump})"',
         "                raise _CounterJumpError(_name, _fid, m)",
         f"        {store}",
-        "        n_ok += 1",
     ]
     if struct_line:
         check.append(struct_line)
+    check += [*range_checks, "        n_ok += 1"]
     check.append(f"        return ({', '.join(values)},)")
     source = "\n".join(
         [
             "def _make():",
             state_init,
-            "    n_ok = n_dlc = n_crc = n_stale = n_jump = 0",
+            "    n_ok = n_dlc = n_crc = n_stale = n_jump = n_value = 0",
             "    def unpack(data):",
             *check,
             "    def counts():",
-            "        return (n_ok, n_dlc, n_crc, n_stale, n_jump)",
+            "        return (n_ok, n_dlc, n_crc, n_stale, n_jump, n_value)",
             "    def reset():",
             *([nonlocal_reset] if nonlocal_reset else []),
             reset_body,
             "    def clear_counts():",
-            "        nonlocal n_ok, n_dlc, n_crc, n_stale, n_jump",
-            "        n_ok = n_dlc = n_crc = n_stale = n_jump = 0",
+            "        nonlocal n_ok, n_dlc, n_crc, n_stale, n_jump, n_value",
+            "        n_ok = n_dlc = n_crc = n_stale = n_jump = n_value = 0",
             "    return unpack, counts, reset, clear_counts",
         ]
     )
@@ -820,18 +844,21 @@ class MessageStats:
     crc: int = 0
     stale: int = 0
     counter_jump: int = 0
+    value: int = 0  # a signal outside its DBC range
 
     @property
     def rejected(self) -> int:
-        return self.dlc + self.crc + self.stale + self.counter_jump
+        return self.dlc + self.crc + self.stale + self.counter_jump + self.value
 
 
 @dataclass(frozen=True)
 class ReceiverStats:
     """Snapshot of a receiver's counts: accepted frames and rejections by reason.
 
-    ``value`` counts frames that passed E2E but failed typed decoding
-    (:class:`SignalValueError`); they are also in ``accepted``.
+    ``value`` counts frames that passed E2E but carry a signal outside its
+    DBC range (rejected by every unpacker, not in ``accepted``) or a value
+    outside its value table in typed decoding (:class:`SignalValueError`; those
+    are also in ``accepted``).
     """
 
     accepted: int
@@ -845,7 +872,7 @@ class ReceiverStats:
 
     @property
     def rejected(self) -> int:
-        return self.dlc + self.crc + self.stale + self.counter_jump + self.unknown_id
+        return self.dlc + self.crc + self.stale + self.counter_jump + self.unknown_id + self.value
 
     def by_reason(self) -> dict[str, int]:
         return {
@@ -1009,7 +1036,7 @@ class Receiver:
             stale=sum(s.stale for s in per.values()),
             counter_jump=sum(s.counter_jump for s in per.values()),
             unknown_id=self._n_unknown,
-            value=self._n_value,
+            value=self._n_value + sum(s.value for s in per.values()),
             per_message=per,
         )
 
