@@ -47,15 +47,15 @@ from dadhil.bus.shell import (
     add_host_arguments,
     apply_realtime,
     bus_kwargs,
-    check_host_arguments,
     install_stop_handlers,
+    number,
     open_bus,
 )
-from dadhil.config import FaultConfig, Scenario, load_scenario
+from dadhil.config import Scenario, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 from dadhil.protocol.codec import Codec
 from firmware_sim.emulator import RELEASE_MODES, Emulator
-from firmware_sim.faults import parse_fault_option, validate_faults
+from firmware_sim.faults import plan_faults
 from firmware_sim.summary import format_summary
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
@@ -81,7 +81,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--duration",
-        type=float,
+        type=number(0, 1e7, lo_open=True),
         metavar="S",
         help="stop after S seconds of plant time (default: run until SIGINT/SIGTERM)",
     )
@@ -93,7 +93,11 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="inject a fault, fields as in [[fault]] (repeatable), "
         "e.g. drop:message=ENC_POS,probability=0.01",
     )
-    run.add_argument("--seed", type=int, help="random seed (default: the scenario's)")
+    run.add_argument(
+        "--seed",
+        type=number(0, 2**63 - 1, integer=True),
+        help="random seed (default: the scenario's)",
+    )
     run.add_argument(
         "--release",
         choices=RELEASE_MODES,
@@ -103,14 +107,14 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--preload",
-        type=float,
+        type=number(0),
         metavar="NM",
         help="drive preload of the held initial state, N m "
         "(default: the scenario's bias for a dual drive, 0 for a single one)",
     )
     run.add_argument(
         "--spin-us",
-        type=float,
+        type=number(0, 1e6, hi_open=True),
         default=150.0,
         metavar="US",
         help="realtime: busy-wait this long before each encoder deadline (default 150)",
@@ -131,25 +135,17 @@ def _configure_logging(level: str) -> None:
 
 def _scenario(args: argparse.Namespace, codec: Codec) -> Scenario:
     scenario = load_scenario(args.scenario)
-    cli_faults: list[FaultConfig] = [parse_fault_option(text) for text in args.fault]
-    labels = [f"{scenario.source}: fault[{i}]" for i in range(len(scenario.faults))]
-    labels += [f"--fault {text}" for text in args.fault]
-    faults = (*scenario.faults, *cli_faults)
-    validate_faults(faults, codec.messages, labels)
+    faults = plan_faults(scenario, args.fault, codec.messages)
     emulator = scenario.emulator
     if args.timing is not None:
         emulator = dataclasses.replace(emulator, timing=args.timing)
     changes: dict[str, Any] = {"emulator": emulator, "faults": faults}
     if args.seed is not None:
-        if args.seed < 0:
-            raise ConfigError(f"--seed {args.seed}: expected a non-negative integer")
         changes["seed"] = args.seed
     return dataclasses.replace(scenario, **changes)
 
 
 def _check_numbers(args: argparse.Namespace, scenario: Scenario) -> None:
-    if args.duration is not None and not args.duration > 0:
-        raise ConfigError(f"--duration {args.duration}: expected a positive number of seconds")
     if not 0 <= args.spin_us < 1e6 / scenario.loop.rate_hz:
         raise ConfigError(f"--spin-us {args.spin_us}: expected 0 <= US < one encoder period")
     limit = scenario.drive.torque_limit_nm
@@ -165,7 +161,6 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
     args = parser.parse_args(argv)
     _configure_logging(args.log_level)
     try:
-        check_host_arguments(args)
         codec = Codec.load(args.dbc)
         scenario = _scenario(args, codec)
         _check_numbers(args, scenario)

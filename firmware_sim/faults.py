@@ -47,7 +47,7 @@ from typing import Any, get_type_hints
 
 import numpy as np
 
-from dadhil.config import FAULT_KINDS, FaultConfig
+from dadhil.config import FAULT_KINDS, FaultConfig, Scenario
 from dadhil.errors import ConfigError
 from dadhil.protocol.codec import DriveFault
 
@@ -124,6 +124,22 @@ def validate_faults(
             )
         if fault.kind == "encoder_noise" and fault.value < 0:
             raise ConfigError(f"{label}: value = {fault.value!r}: a standard deviation is >= 0")
+
+
+def plan_faults(
+    scenario: Scenario, options: Sequence[str], messages: Iterable[str]
+) -> tuple[FaultConfig, ...]:
+    """The scenario's ``[[fault]]`` tables and the ``--fault`` options, checked against the DBC.
+
+    One home for the check, so that ``dadhil hil`` refuses a bad plan before it
+    starts any process, with the line the emulator would print.
+    """
+    cli = [parse_fault_option(text) for text in options]
+    labels = [f"{scenario.source}: fault[{i}]" for i in range(len(scenario.faults))]
+    labels += [f"--fault {text}" for text in options]
+    faults = (*scenario.faults, *cli)
+    validate_faults(faults, messages, labels)
+    return faults
 
 
 def parse_fault_option(text: str) -> FaultConfig:

@@ -2,9 +2,8 @@
 # Set up (if needed) and run the main job: the HIL demo. The firmware emulator runs as a
 # separate process on a private unixcan bus, the real-time controller drives it at 1 kHz
 # for the paper scenario, and both stop cleanly; the summary goes to out/hil.json.
-#
-# --encoder-timeout-ms 25: shared VMs like this one stall processes for several ms at
-# times (see README), which the rig default of 3 periods would turn into a SAFE stop.
+# (dadhil hil's encoder timeout defaults to 25 ms: this shared VM stalls processes for
+# several ms at times, see README; a rig run with dadhil run keeps 3 periods.)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if [ ! -x .venv/bin/python ]; then
@@ -12,4 +11,4 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check -e .
 mkdir -p out
-.venv/bin/dadhil hil --scenario paper --duration 10 --encoder-timeout-ms 25 --json out/hil.json "$@"
+.venv/bin/dadhil hil --scenario paper --duration 10 --json out/hil.json "$@"

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, get_type_hints
 
 from dadhil.errors import ConfigError
+from dadhil.files import read_text
 
 INF = math.inf
 
@@ -417,10 +418,7 @@ def _read_raw(name_or_path: str, seen: tuple[str, ...] = ()) -> tuple[dict[str, 
     path = Path(name_or_path)
     if name_or_path.endswith(".toml") or path.exists():
         source = str(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise ConfigError(f"{source}: cannot read scenario file ({exc.strerror})") from None
+        text = read_text(path, "scenario file")
     else:
         names = builtin_scenarios()
         if name_or_path not in names:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -92,7 +93,7 @@ def test_bad_scenario_value_is_one_line(tmp_path):
 @pytest.mark.parametrize(
     ("args", "needle"),
     [
-        (("hil", "--duration", "-1"), "--duration -1"),
+        (("hil", "--duration", "-1"), "--duration: -1: out of range"),
         (("hil", "--rate", "5"), "--rate 5.0: out of range"),
         (("hil", "--fault", "bogus:x=1"), "unknown kind 'bogus'"),
         (("hil", "-i", "unixcan"), "give both -i and -c"),
@@ -106,3 +107,91 @@ def test_bad_realtime_input_is_one_line_before_anything_starts(args, needle):
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1, p.stderr
     assert needle in lines[0]
+
+
+# ------------------------------------------------------------ hostile and careless input
+
+NUMBERS = [
+    ("hil", "--encoder-timeout-ms", "nan"),
+    ("hil", "--encoder-timeout-ms", "inf"),
+    ("hil", "--rate", "0"),
+    ("hil", "--rate", "nan"),
+    ("hil", "--duration", "inf"),
+    ("hil", "--spin-us", "-1"),
+    ("hil", "--cpu", "-1"),
+    ("hil", "--rt-priority", "100"),
+    ("hil", "-b", "-5"),
+    ("run", "--encoder-timeout-ms", "nan"),
+    ("run", "--rate", "0"),
+    ("emulate", "--duration", "inf"),
+    ("emulate", "--duration", "nan"),
+    ("emulate", "--spin-us", "nan"),
+    ("emulate", "--preload", "nan"),
+    ("emulate", "--seed", "-1"),
+]
+
+
+@pytest.mark.parametrize(("command", "option", "value"), NUMBERS)
+def test_every_numeric_option_is_checked_where_it_is_typed(tmp_path, command, option, value):
+    extra = ("-i", "unixcan", "-c", "x") if command == "run" else ()
+    p = subprocess.run(
+        [*DADHIL, command, *extra, option, value],
+        capture_output=True, text=True, timeout=60, env={**_env(), "TMPDIR": str(tmp_path)},
+    )  # fmt: skip
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and option in lines[0] and value in lines[0], p.stderr
+    assert list(tmp_path.iterdir()) == []  # nothing started, nothing left behind
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ)
+
+
+def test_bad_files_are_one_line(tmp_path):
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(bytes(range(256)))
+    latin = tmp_path / "latin.toml"
+    latin.write_bytes(b'name = "caf\xe9"\n')
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    cases = [
+        (("sim", "--scenario", str(binary)), "not a text file"),
+        (("sim", "--scenario", str(latin)), "not utf-8 text"),
+        (("sim", "--scenario", str(fifo)), "not a regular file"),  # it used to hang
+        (("sim", "--scenario", "/dev/zero"), "not a regular file"),  # it used to read forever
+        (("sim", "--scenario", str(tmp_path)), "not a regular file"),
+        (("emulate", "--dbc", str(binary)), "not a text file"),
+        (("emulate", "--dbc", "/dev/zero"), "not a regular file"),
+    ]
+    for args, needle in cases:
+        p = subprocess.run([*DADHIL, *args], capture_output=True, text=True, timeout=30)
+        assert p.returncode == 2, (args, p.stderr)
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], (args, p.stderr)
+
+
+def test_a_bad_fault_plan_is_refused_before_any_process_starts(tmp_path):
+    bad = tmp_path / "faults.toml"
+    bad.write_text('base = "paper"\n[[fault]]\nkind = "drive_fault"\nfault = "BOGUS"\n')
+    for args, needle in (
+        (("--fault", "drop:message=NOPE,probability=0.1"), "message 'NOPE' is not in the CAN"),
+        (("--scenario", str(bad)), "BOGUS"),
+    ):
+        p = subprocess.run(
+            [*DADHIL, "hil", "--quiet", *args],
+            capture_output=True, text=True, timeout=60, env={**_env(), "TMPDIR": str(tmp_path)},
+        )  # fmt: skip
+        assert p.returncode == 2, p.stderr
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0], p.stderr  # not SAFE, not ESTOP
+        assert [x.name for x in tmp_path.iterdir()] == ["faults.toml"]  # no run directory
+
+
+def test_hil_tolerates_host_stalls_by_default_and_says_so(tmp_path):
+    out = tmp_path / "h.json"
+    p = run("hil", "--duration", "1", "--quiet", "--json", str(out))
+    assert p.returncode in (0, 1), p.stderr  # 1: a stall beyond even 25 ms (README)
+    data = json.loads(out.read_text())
+    assert data["encoder_timeout_us"] == pytest.approx(25_000)
+    assert "dadhil hil's default" in data["encoder_timeout"]

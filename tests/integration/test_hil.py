@@ -242,3 +242,28 @@ def test_emulator_that_dies_at_start_is_reported_at_once():
     assert time.monotonic() - started < 30  # not the 120 s start timeout
     assert res.cause is not None
     assert "emulator process exited" in res.cause and "--spin-us" in res.cause
+
+
+def test_a_hil_killed_with_sigkill_is_cleaned_up_by_the_next_start(tmp_path):
+    p = _hil(tmp_path, "--duration", "20")
+    tmp = tmp_path / "tmp"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline and not list(tmp.glob("dadhil-hil-*")):
+        time.sleep(0.05)
+    time.sleep(0.5)
+    p.kill()
+    p.wait()
+    left = list(tmp.glob("dadhil-hil-*"))
+    assert left, "no run directory was left behind: this test checks nothing"
+    # Someone else's directory, and a link with a dead PID's name, are never touched.
+    other = tmp / "dadhil-hil-1-keep"
+    other.mkdir()
+    link = tmp / "dadhil-hil-999999-link"
+    link.symlink_to(tmp_path)
+    q = _hil(tmp_path, "--duration", "0.5")
+    q.communicate(timeout=60)
+    assert not any(path.exists() for path in left)
+    assert other.exists()  # PID 1 lives
+    assert link.is_symlink() and tmp_path.exists()
+    time.sleep(0.2)
+    assert _leftovers(str(tmp_path)) == []

@@ -31,7 +31,7 @@ from dadhil.bus.shell import (
     add_bus_arguments,
     add_host_arguments,
     bus_kwargs,
-    check_host_arguments,
+    number,
     open_bus,
 )
 from dadhil.config import Scenario, builtin_scenarios, load_scenario
@@ -237,25 +237,23 @@ def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> in
 
 
 def _check_run_args(args: argparse.Namespace) -> None:
-    if args.duration is not None and not 0.0 < args.duration <= 86400.0:
-        raise DadhilError(f"--duration {args.duration:g}: must be in (0, 86400] s")
     if args.spin_us is not None and args.interface not in (None, "unixcan"):
         raise DadhilError("--spin-us applies to -i unixcan only")
-    check_host_arguments(args)
 
 
 def cmd_hil(args: argparse.Namespace) -> int:
     from dadhil.app.hil import HilOptions, run_hil
-    from firmware_sim.faults import parse_fault_option
+    from dadhil.protocol.codec import Codec
+    from firmware_sim.faults import plan_faults
 
     _check_run_args(args)
-    for text in args.fault or ():
-        parse_fault_option(text)  # bad input ends here, before any process starts
-
     if (args.interface is None) != (args.channel is None):
         raise DadhilError("give both -i and -c, or neither (a private unixcan bus)")
+    scenario = _run_scenario(args)
+    # The whole fault plan, checked as the emulator will check it, before any process starts.
+    plan_faults(scenario, args.fault or (), Codec.load().messages)
     opts = HilOptions(
-        scenario=_run_scenario(args),
+        scenario=scenario,
         duration_s=args.duration,
         interface=args.interface,
         channel=args.channel,
@@ -310,8 +308,14 @@ def build_parser() -> argparse.ArgumentParser:
         add_bus_arguments(p, required=name == "run")
         add_host_arguments(p)
         p.add_argument("--scenario", default="paper", help=scen_help)
-        p.add_argument("--duration", type=float, help="run time, s (default: the scenario's)")
-        p.add_argument("--rate", type=float, help="loop rate, Hz (default: the scenario's)")
+        p.add_argument(
+            "--duration",
+            type=number(0, 86400, lo_open=True),
+            help="run time, s (default: the scenario's)",
+        )
+        p.add_argument(
+            "--rate", type=number(0, lo_open=True), help="loop rate, Hz (default: the scenario's)"
+        )
         p.add_argument(
             "--timing",
             choices=("realtime", "lockstep"),
@@ -320,12 +324,12 @@ def build_parser() -> argparse.ArgumentParser:
         )
         p.add_argument(
             "--encoder-timeout-ms",
-            type=float,
+            type=number(0, 60_000, lo_open=True),
             help="SAFE after this long without a valid ENC_POS (default: 3 periods)",
         )
         p.add_argument(
             "--spin-us",
-            type=float,
+            type=number(0, 1e6, hi_open=True),
             help="unixcan: spin this long in recv before sleeping (default 100; about the "
             "period: a core busy, the lowest latency)",
         )

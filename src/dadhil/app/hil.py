@@ -18,8 +18,10 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import signal
+import stat
 import subprocess
 import sys
 import tempfile
@@ -33,6 +35,55 @@ from dadhil.config import Scenario, dump_scenario
 from dadhil.errors import DadhilError
 from dadhil.node.loop import CycleLog, LoopOptions, LoopSummary, run_controller
 from firmware_sim.summary import EmulatorSummary
+
+HIL_ENCODER_TIMEOUT_MS = 25.0
+"""The encoder timeout of a realtime ``dadhil hil`` run unless one is given.
+
+``dadhil hil`` plays a simulated rig on a general-purpose host, which stalls
+processes for 3-10 ms several times per 10 s (README): the rig default of 3
+periods would end such runs in SAFE although nothing is wrong with the rig.
+25 ms tolerates those stalls and stays below the drives' 50 ms command
+watchdog, so a controller that really stops still trips the drives second.
+``dadhil run`` against a rig keeps 3 periods.
+"""
+
+_WORKDIR = re.compile(r"dadhil-(?:hil|bus)-(\d+)-")
+
+
+def remove_stale_workdirs(tmp: str | None = None) -> list[str]:
+    """Remove the work and bus directories of ``dadhil hil`` runs whose process is gone.
+
+    A run killed with SIGKILL cannot clean up; the next one does. Only
+    directories (never links) owned by this user, named with a dead PID.
+    """
+    base = Path(tmp or tempfile.gettempdir())
+    removed = []
+    with contextlib.suppress(OSError):
+        for entry in os.scandir(base):
+            match = _WORKDIR.match(entry.name)
+            if match is None:
+                continue
+            try:
+                st = entry.stat(follow_symlinks=False)
+            except OSError:
+                continue
+            if not stat.S_ISDIR(st.st_mode) or st.st_uid != os.getuid():
+                continue
+            if _alive(int(match.group(1))):
+                continue
+            shutil.rmtree(entry.path, ignore_errors=True)
+            removed.append(entry.path)
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # someone else's: not ours to judge
+    return True
 
 
 @dataclass(frozen=True)
@@ -106,6 +157,7 @@ class HilSummary:
     emulator: EmulatorSummary | None  # None: it wrote none (it died)
     timing: str
     emulator_exit: str | None = None  # "emulator exited 1: <its last lines>" when it failed
+    encoder_timeout: str = ""  # the timeout and why it was chosen
 
     @property
     def cause(self) -> str | None:
@@ -127,6 +179,7 @@ class HilSummary:
             out["emulator"] = self.emulator.to_dict()
             out["gap_crossings"] = self.emulator.gap_crossings
         out["timing"] = self.timing
+        out["encoder_timeout"] = self.encoder_timeout
         return out
 
 
@@ -143,17 +196,21 @@ class HilResult:
 def run_hil(opts: HilOptions) -> HilResult:
     """Run the HIL demo; ``result.cause`` says why it ended in SAFE, if it did."""
     scenario = opts.scenario
+    timeout_ms = opts.encoder_timeout_ms
+    if timeout_ms is None and scenario.emulator.timing == "realtime":
+        timeout_ms = HIL_ENCODER_TIMEOUT_MS
     options = LoopOptions.for_run(
         scenario,
         duration_s=opts.duration_s,
-        encoder_timeout_ms=opts.encoder_timeout_ms,
+        encoder_timeout_ms=timeout_ms,
         rt_priority=opts.rt_priority,
         cpu=opts.cpu,
         # The emulator is ours: wait as long as its start takes (seconds of imports
         # on a slow host), but stop at once if it exits (peer_alive below).
         start_timeout_s=120.0,
     )
-    work = Path(tempfile.mkdtemp(prefix="dadhil-hil-"))  # 0700
+    remove_stale_workdirs()
+    work = Path(tempfile.mkdtemp(prefix=f"dadhil-hil-{os.getpid()}-"))  # 0700
     cleanup = [work]
     try:
         scenario_file = work / "scenario.toml"
@@ -167,7 +224,7 @@ def run_hil(opts: HilOptions) -> HilResult:
                 base = work / "bus"
                 base.mkdir(mode=0o700)
             else:
-                base = Path(tempfile.mkdtemp(prefix="dadhil-bus-", dir="/tmp"))
+                base = Path(tempfile.mkdtemp(prefix=f"dadhil-bus-{os.getpid()}-", dir="/tmp"))
                 cleanup.append(base)
             env["DADHIL_UNIXCAN_DIR"] = str(base)
             bus_kwargs["base_dir"] = str(base)
@@ -200,7 +257,16 @@ def run_hil(opts: HilOptions) -> HilResult:
         if emu_file.exists():
             with contextlib.suppress(ValueError, OSError, DadhilError):
                 emulator = EmulatorSummary.from_dict(json.loads(emu_file.read_text()))
-        summary = HilSummary(loop.summary, emulator, scenario.emulator.timing, exit_detail)
+        rule = f"{options.supervisor.encoder_timeout_periods * scenario.period_s * 1e3:g} ms, " + (
+            "dadhil hil's default: tolerates host stalls, below the drives' 50 ms watchdog"
+            if opts.encoder_timeout_ms is None and timeout_ms is not None
+            else "as given"
+            if opts.encoder_timeout_ms is not None
+            else "lockstep default: wall-clock silence is a slow host"
+        )
+        summary = HilSummary(
+            loop.summary, emulator, scenario.emulator.timing, exit_detail, encoder_timeout=rule
+        )
         return HilResult(summary, loop.log)
     finally:
         for path in cleanup:

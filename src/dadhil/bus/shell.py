@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import ctypes
+import math
 import os
 import signal
 import threading
@@ -37,6 +38,42 @@ PR_SET_PDEATHSIG = 1  # prctl(2)
 PR_SET_TIMERSLACK = 29
 
 
+def number(
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    integer: bool = False,
+) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number in the interval, else one line naming the option.
+
+    ``nan``, ``inf`` and out-of-range values are refused where they are typed,
+    before anything starts (argparse adds the option's name to the message).
+    """
+
+    def parse(text: str) -> float:
+        try:
+            value: float = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{text!r}: expected {'an integer' if integer else 'a number'}"
+            ) from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number")
+        below = value < lo or (lo_open and value == lo)
+        above = value > hi or (hi_open and value == hi)
+        if below or above:
+            left, right = "(" if lo_open else "[", ")" if hi_open else "]"
+            raise argparse.ArgumentTypeError(
+                f"{text}: out of range, allowed {left}{lo:g}, {hi:g}{right}"
+            )
+        return value
+
+    parse.__name__ = "integer" if integer else "number"  # argparse names the type in errors
+    return parse
+
+
 class OneLineParser(argparse.ArgumentParser):
     """argparse that reports a usage error as one line, ``prog: error: ...``, exit 2."""
 
@@ -53,7 +90,7 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, required: bool = False
     group.add_argument(
         "-c", "--channel", required=required, help="channel, e.g. bench0 (unixcan), vcan0, can0"
     )
-    group.add_argument("-b", "--bitrate", type=int, help="bit rate, bit/s")
+    group.add_argument("-b", "--bitrate", type=number(1, 1e8, integer=True), help="bit rate, bit/s")
     group.add_argument(
         "--bus-kwargs",
         nargs="+",
@@ -69,20 +106,14 @@ def add_host_arguments(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("host")
     group.add_argument(
         "--rt-priority",
-        type=int,
+        type=number(0, 99, integer=True),
         default=0,
         metavar="N",
         help="run with SCHED_FIFO priority N, 1-99 (needs the privilege; default 0: off)",
     )
-    group.add_argument("--cpu", type=int, metavar="N", help="pin the process to CPU N")
-
-
-def check_host_arguments(args: argparse.Namespace) -> None:
-    """Range checks of :func:`add_host_arguments`' options (ConfigError naming the option)."""
-    if not 0 <= args.rt_priority <= 99:
-        raise ConfigError(f"--rt-priority {args.rt_priority}: expected 0 (off) to 99")
-    if args.cpu is not None and args.cpu < 0:
-        raise ConfigError(f"--cpu {args.cpu}: expected a CPU number >= 0")
+    group.add_argument(
+        "--cpu", type=number(0, 4095, integer=True), metavar="N", help="pin the process to CPU N"
+    )
 
 
 def bus_kwargs(items: Sequence[str]) -> dict[str, Any]:

@@ -77,6 +77,7 @@ from typing import Any, NamedTuple
 import cantools.database
 
 from dadhil.errors import ConfigError, ProtocolError
+from dadhil.files import read_text
 from dadhil.protocol import crc as _crc
 
 __all__ = [
@@ -1234,10 +1235,7 @@ class Codec:
             DbcContractError: it parses but breaks the dadhil contract.
         """
         where = default_dbc_path() if path is None else Path(path)
-        try:
-            text = where.read_bytes().decode("cp1252")  # cantools' DBC default
-        except OSError as exc:
-            raise ConfigError(f"{where}: cannot read CAN database: {exc.strerror or exc}") from None
+        text = read_text(where, "CAN database", encoding="cp1252")  # cantools' DBC default
         return cls.from_string(text, source=str(where))
 
     @classmethod
