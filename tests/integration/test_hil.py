@@ -93,24 +93,46 @@ def _wait_running(bus: can.BusABC, codec: Codec, timeout: float = 15.0) -> None:
     raise AssertionError(f"never RUNNING with both drives ARMED (armed={armed})")
 
 
-def _kill_emulator_once(env, base, channel: str, out: Path) -> tuple[float, int, str, dict]:
+FLOOD = """
+import sys, time, can
+bus = can.Bus(interface="unixcan", channel=sys.argv[1])
+ids = [0x555, 0x123, 0x7FF]  # IDs the controller does not read
+msgs = [can.Message(arbitration_id=i, is_extended_id=False, data=bytes(8)) for i in ids]
+end = time.monotonic() + float(sys.argv[2])
+n = 0
+while time.monotonic() < end:
+    bus.send(msgs[n % 3])
+    n += 1
+    if n % 4 == 0:
+        time.sleep(0.0001)  # about 20,000 frames/s
+bus.shutdown()
+"""
+
+
+def _kill_emulator_once(
+    env, base, channel: str, out: Path, *extra: str, flood: bool = False
+) -> tuple[float, int, str, dict]:
     codec = Codec.load()
     listener = can.Bus(interface="unixcan", channel=channel, base_dir=str(base))
     emu = _start_emulator(env, channel)
-    ctrl = _start_controller(env, channel, out)
+    ctrl = _start_controller(env, channel, out, *extra)
+    flooder = None
     try:
         # A host stall may stop it before RUNNING: kill anyway, the loop below retries.
         with contextlib.suppress(AssertionError):
             _wait_running(listener, codec)
-        _drain(listener, 0.05)  # a unixcan peer that stops reading slows every sender
+        _drain(listener, 0.05)
         listener.shutdown()
+        if flood:
+            flooder = subprocess.Popen([PY, "-c", FLOOD, channel, "10"], env=env)
+            time.sleep(0.3)
         emu.kill()
         killed = time.time()
         emu.wait()
         _, err = ctrl.communicate(timeout=20)
     finally:
-        for p in (emu, ctrl):
-            if p.poll() is None:
+        for p in (emu, ctrl, flooder):
+            if p is not None and p.poll() is None:
                 p.kill()
     return killed, ctrl.returncode, err, json.loads(out.read_text())
 
@@ -133,6 +155,20 @@ def test_emulator_killed_puts_controller_in_safe(bus_env, tmp_path):
     if summary["safe_entered_wall"] >= killed:
         assert summary["cycles"] > 10  # what it recorded before the fault is kept
         assert summary["safe_entered_wall"] - killed < 0.1
+
+
+def test_a_flood_of_other_frames_does_not_delay_the_encoder_timeout(bus_env, tmp_path):
+    """20,000 frames/s of IDs the controller does not read while the encoder dies."""
+    env, base = bus_env
+    killed, code, err, summary = _kill_emulator_once(
+        env, base, "fl", tmp_path / "run.json", "--encoder-timeout-ms", "25", flood=True
+    )
+    assert code == 1
+    assert summary["safe_cause"] == "encoder_timeout", err
+    if summary["safe_entered_wall"] >= killed:  # not tripped early by a host stall
+        # Today's figure before the fix: 44-52 ms. The timeout is 25 ms; the rest is
+        # the last frame's age at the kill and scheduling on this shared VM.
+        assert summary["safe_entered_wall"] - killed < 0.035
 
 
 def test_controller_killed_drives_disarm_by_watchdog(bus_env, tmp_path):
