@@ -51,7 +51,7 @@ from dadhil.bus.shell import (
     number,
     open_bus,
 )
-from dadhil.config import Scenario, load_scenario
+from dadhil.config import Scenario, fault_help, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 from dadhil.protocol.codec import Codec
 from firmware_sim.emulator import RELEASE_MODES, Emulator
@@ -69,6 +69,8 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         prog=prog or "python -m firmware_sim",
         description="Firmware emulator: the ENC, DRV1 and DRV2 nodes and the backlash plant "
         "on a CAN bus, speaking the dadhil DBC.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=fault_help(),
     )
     add_bus_arguments(parser)
     run = parser.add_argument_group("run")

@@ -12,3 +12,4 @@ fi
 .venv/bin/python -m pip install -q --disable-pip-version-check -e .
 mkdir -p out
 .venv/bin/dadhil hil --scenario paper --duration 10 --json out/hil.json "$@"
+echo "dadhil: to run the README's commands in this shell: source .venv/bin/activate" >&2

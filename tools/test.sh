@@ -13,3 +13,4 @@ fi
 .venv/bin/mypy
 .venv/bin/lint-imports
 .venv/bin/pytest -q "$@"
+echo "dadhil: to run the README's commands in this shell: source .venv/bin/activate" >&2

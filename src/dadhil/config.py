@@ -208,18 +208,62 @@ class LimitsConfig:
     tracking_error_rad: float = _num(0.5, 0.0, 100.0, lo_open=True)
 
 
-FAULT_KINDS = (
-    "drop",  # message, probability: each frame of the message lost with that probability
-    "delay",  # message, delay_s (+ jitter_s uniform): frames sent late
-    "corrupt_crc",  # message, probability: CRC byte flipped
-    "counter_freeze",  # message, start_s, duration_s: the alive counter stops
-    "encoder_stuck",  # start_s, duration_s: position frozen
-    "encoder_noise",  # value (rad, standard deviation), from start_s for duration_s
-    "encoder_offset",  # value (rad), from start_s for duration_s
-    "drive_fault",  # drive (1|2), start_s, fault (a DBC fault bit name)
-    "backlash_growth",  # value (rad/s of half gap growth), from start_s
-    "bus_silence",  # start_s, duration_s: the emulator sends nothing
-)
+FAULTS: dict[str, tuple[str, str]] = {
+    # kind: (what it does, with the keys it reads; an example of its --fault form)
+    "drop": (
+        "each frame of message lost with probability",
+        "drop:message=ENC_POS,probability=0.01",
+    ),
+    "delay": (
+        "frames of message sent delay_s late (+ uniform jitter_s)",
+        "delay:message=ENC_POS,delay_s=0.0005,jitter_s=0.0005",
+    ),
+    "corrupt_crc": (
+        "CRC byte of message flipped with probability",
+        "corrupt_crc:message=DRV1_STATUS,probability=0.01",
+    ),
+    "counter_freeze": (
+        "alive counter of message stops from start_s for duration_s",
+        "counter_freeze:message=ENC_POS,start_s=2,duration_s=0.05",
+    ),
+    "encoder_stuck": (
+        "position frozen from start_s for duration_s",
+        "encoder_stuck:start_s=2,duration_s=1",
+    ),
+    "encoder_noise": (
+        "Gaussian noise of value rad (standard deviation) from start_s for duration_s",
+        "encoder_noise:value=0.001",
+    ),
+    "encoder_offset": (
+        "reading offset by value rad from start_s for duration_s",
+        "encoder_offset:value=3,start_s=2",
+    ),
+    "drive_fault": (
+        "drive (1 or 2) faults with the DBC fault bit fault at start_s",
+        "drive_fault:drive=1,start_s=1,fault=OVERTEMP",
+    ),
+    "backlash_growth": (
+        "the half gap grows by value rad/s from start_s (wear)",
+        "backlash_growth:value=0.002,start_s=1",
+    ),
+    "bus_silence": (
+        "the emulator sends nothing from start_s for duration_s",
+        "bus_silence:start_s=2,duration_s=0.1",
+    ),
+}
+"""The fault kinds of ``[[fault]]`` tables and ``--fault``; times from the release (s),
+``duration_s = 0``: until the end."""
+FAULT_KINDS = tuple(FAULTS)
+
+
+def fault_help() -> str:
+    """The fault kinds and an example of each, for ``--help`` and errors."""
+    width = max(len(k) for k in FAULTS)
+    lines = ["fault kinds (--fault KIND:key=value,..., or a [[fault]] table):"]
+    for kind, (what, example) in FAULTS.items():
+        lines.append(f"  {kind:<{width}}  {what}")
+        lines.append(f"  {'':<{width}}  e.g. --fault {example}")
+    return "\n".join(lines)
 
 
 @dataclass(frozen=True)

@@ -34,7 +34,7 @@ from dadhil.bus.shell import (
     number,
     open_bus,
 )
-from dadhil.config import Scenario, builtin_scenarios, load_scenario
+from dadhil.config import Scenario, builtin_scenarios, fault_help, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 
 
@@ -271,7 +271,11 @@ def cmd_hil(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineParser(prog="dadhil", description=__doc__.splitlines()[0] if __doc__ else None)
+    parser = OneLineParser(
+        prog="dadhil",
+        description="dadhil: hardware-in-the-loop bridge over CAN for a drive-anti-drive "
+        "pendulum with backlash (offline simulation, ablation, HIL, real-time controller).",
+    )
     parser.add_argument("--version", action="version", version=f"dadhil {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     scen_help = f"packaged scenario ({', '.join(builtin_scenarios())}) or a .toml path"
@@ -304,7 +308,13 @@ def build_parser() -> argparse.ArgumentParser:
         ("run", "real-time controller loop on a CAN bus"),
         ("hil", "emulator process + controller on a private bus: the HIL demo"),
     ):
-        p = sub.add_parser(name, help=helptext)
+        p = sub.add_parser(
+            name,
+            help=helptext,
+            description=helptext,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+            epilog=fault_help() if name == "hil" else None,
+        )
         add_bus_arguments(p, required=name == "run")
         add_host_arguments(p)
         p.add_argument("--scenario", default="paper", help=scen_help)
