@@ -9,6 +9,9 @@ Three runs of `dadhil hil` on a private unixcan bus, realtime timing:
 2. The `paper` scenario (10 s) at 1 kHz: tracking metrics beside the offline
    simulation of the same scenario, and their ratio.
 3. 2 kHz for 10 s (the bus limit at 1 Mbit/s is near 3 kHz).
+4. The live view's cost: 1 kHz runs of --view-s seconds with the monitor
+   (``dadhil monitor`` in its own process, drawing on a pseudo-terminal, as on a
+   person's screen) and with ``--quiet``, alternating, --view-pairs times.
 
 Prints a table; --json writes every figure.
 
@@ -18,9 +21,12 @@ Prints a table; --json writes every figure.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import pty
 import sys
+import threading
 from typing import Any
 
 from dadhil.app.hil import HilOptions, run_hil
@@ -51,18 +57,36 @@ def hil(
     rate: float | None,
     timeout_ms: float | None,
     spin_us: float | None = None,
+    monitor: bool = False,
 ) -> dict[str, Any]:
+    screen = None
+    if monitor:  # a terminal for the monitor to draw on, read and discarded
+        master, screen = pty.openpty()
+        drain = threading.Thread(target=_discard, args=(master,), daemon=True)
+        drain.start()
     opts = HilOptions(
         scenario=load_scenario(scenario).with_loop(rate_hz=rate),
         duration_s=duration,
         encoder_timeout_ms=timeout_ms,
         bus_kwargs={} if spin_us is None else {"busy_poll_us": spin_us},
+        monitor=monitor,
+        monitor_stderr=screen,
     )
-    summary = run_hil(opts).summary.to_dict()
+    try:
+        summary = run_hil(opts).summary.to_dict()
+    finally:
+        if screen is not None:
+            os.close(screen)
     out = {k: summary.get(k) for k in (*TIMING_KEYS, *TRACK_KEYS, "cause")}
     emu = summary.get("emulator") or {}
     out["emulator"] = {k: v for k, v in emu.items() if not isinstance(v, dict | list)}
     return out
+
+
+def _discard(fd: int) -> None:
+    with contextlib.suppress(OSError):
+        while os.read(fd, 65536):
+            pass
 
 
 def main() -> int:
@@ -76,6 +100,8 @@ def main() -> int:
         help="SAFE threshold; 25 ms so host stalls are counted (enc_gaps_over_3_periods), "
         "not fatal; 0: the rig default of 3 periods",
     )
+    ap.add_argument("--view-s", type=float, default=20.0, help="length of each live-view run")
+    ap.add_argument("--view-pairs", type=int, default=2, help="monitor/quiet pairs")
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args()
     tmo = args.encoder_timeout_ms or None
@@ -96,12 +122,19 @@ def main() -> int:
     print("3) 10 s at 2 kHz ...", flush=True)
     result["fast_2khz"] = hil(args.scenario, 10.0, 2000.0, tmo)
 
+    n, s = args.view_pairs, args.view_s
+    print(f"4) the live view: {n} x ({s:g} s with, {s:g} s without)", flush=True)
+    for i in range(args.view_pairs):
+        result[f"view_on_{i}"] = hil(args.scenario, args.view_s, 1000.0, tmo, monitor=True)
+        result[f"view_off_{i}"] = hil(args.scenario, args.view_s, 1000.0, tmo)
+    view_keys = [f"view_{w}_{i}" for i in range(args.view_pairs) for w in ("on", "off")]
+
     print()
     print(
         f"{'run':15s} {'cycles':>7s} {'lat p50':>8s} {'lat p99':>8s} {'missed':>8s} "
         f"{'gaps>3T':>8s} {'max gap':>8s} {'cause'}"
     )
-    for key in ("long_1khz", "long_1khz_spin", "fast_2khz"):
+    for key in ("long_1khz", "long_1khz_spin", "fast_2khz", *view_keys):
         r = result[key]
         print(
             f"{key:15s} {r['cycles']:7d} {r['latency_p50_us']:7.0f}u {r['latency_p99_us']:7.0f}u "
@@ -127,6 +160,18 @@ def main() -> int:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(result, fh, indent=2)
+    for w in ("on", "off"):
+        runs = [result[f"view_{w}_{i}"] for i in range(args.view_pairs)]
+        result[f"view_{w}_missed_fraction"] = sum(r["missed_cycles"] for r in runs) / max(
+            1, sum(r["cycles"] for r in runs)
+        )
+        result[f"view_{w}_latency_p99_us"] = max(r["latency_p99_us"] or 0.0 for r in runs)
+    print(
+        f"live view on: missed {100 * result['view_on_missed_fraction']:.3f} %, "
+        f"latency p99 (worst run) {result['view_on_latency_p99_us']:.0f} us; "
+        f"off: {100 * result['view_off_missed_fraction']:.3f} %, "
+        f"{result['view_off_latency_p99_us']:.0f} us"
+    )
     causes = [result[k].get("cause") for k in ("long_1khz", "long_1khz_spin", "fast_2khz")]
     failed = [c for c in (*causes, t["hil"].get("cause")) if c]
     return 1 if failed else 0

@@ -13,7 +13,11 @@ exits 1. Nothing already written is removed.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
+import os
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -214,10 +218,27 @@ def cmd_run(args: argparse.Namespace) -> int:
         cpu=args.cpu,
     )
     bus = open_bus(args.interface, args.channel, args.bitrate, **_controller_bus_kwargs(args))
-    try:
-        loop = run_controller(bus, scenario, options, dashboard=not args.quiet)
-    finally:
-        bus.shutdown()
+    with contextlib.ExitStack() as stack:
+        telemetry = None
+        if _wants_monitor(args):
+            from dadhil.app.hil import monitor_process
+
+            work = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="dadhil-run-")))
+            telemetry = str(work / "telemetry.sock")
+            stack.enter_context(
+                monitor_process(
+                    args.interface,
+                    args.channel,
+                    dict(os.environ),
+                    Path(telemetry),
+                    None,
+                    args.bitrate,
+                )
+            )
+        try:
+            loop = run_controller(bus, scenario, options, telemetry=telemetry)
+        finally:
+            bus.shutdown()
     assert loop.summary is not None
     return _finish(args, f"dadhil run: {scenario.name}", loop.summary.to_dict())
 
@@ -234,6 +255,27 @@ def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> in
         print(f"dadhil: fault: {summary['cause']}", file=sys.stderr)
         return EXIT_FAULT
     return 0
+
+
+def _wants_monitor(args: argparse.Namespace) -> bool:
+    """A live view (``dadhil monitor`` in its own process) on a terminal, unless --quiet."""
+    return not args.quiet and sys.stderr.isatty()
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    from dadhil.app.monitor import run_monitor
+
+    scenario = load_scenario(args.scenario)
+    return run_monitor(
+        args.interface,
+        args.channel,
+        bitrate=args.bitrate,
+        bus_kwargs=bus_kwargs(args.bus_kwargs),
+        telemetry_path=args.telemetry,
+        counts_per_rev=scenario.encoder.counts_per_rev,
+        duration_s=args.duration,
+        force_terminal=True if args.force_terminal else None,
+    )
 
 
 def _check_run_args(args: argparse.Namespace) -> None:
@@ -259,7 +301,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         channel=args.channel,
         bitrate=args.bitrate,
         bus_kwargs=_controller_bus_kwargs(args),
-        dashboard=not args.quiet,
+        monitor=_wants_monitor(args),
         rt_priority=args.rt_priority,
         cpu=args.cpu,
         emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
@@ -344,7 +386,9 @@ def build_parser() -> argparse.ArgumentParser:
             "period: a core busy, the lowest latency)",
         )
         p.add_argument("--json", metavar="OUT.json", help="write the summary")
-        p.add_argument("--quiet", action="store_true", help="no dashboard, no table")
+        p.add_argument(
+            "--quiet", action="store_true", help="no live view (dadhil monitor), no tables"
+        )
         if name == "hil":
             p.add_argument(
                 "--fault", action="append", metavar="KIND:key=value,...",
@@ -352,10 +396,37 @@ def build_parser() -> argparse.ArgumentParser:
             )  # fmt: skip
         p.set_defaults(func=cmd_run if name == "run" else cmd_hil)
 
+    mon = sub.add_parser(
+        "monitor",
+        help="live view of a controller and its rig from another process (any bus)",
+        description="A bus peer that decodes every frame (and, with --telemetry, the "
+        "controller's own figures) and draws a live view on stderr until Ctrl-C.",
+    )
+    add_bus_arguments(mon, required=True)
+    mon.add_argument("--telemetry", metavar="PATH", help="Unix socket the controller reports to")
+    mon.add_argument("--scenario", default="paper", help="for the encoder's counts per rev")
+    mon.add_argument("--duration", type=number(0, lo_open=True), help="stop after S seconds")
+    mon.add_argument("--force-terminal", action="store_true", help=argparse.SUPPRESS)
+    mon.set_defaults(func=cmd_monitor)
+
     sub.add_parser(
         "emulate", help="the firmware emulator (python -m firmware_sim); see dadhil emulate -h"
     )
     return parser
+
+
+def _configure_logging(*, quiet: bool) -> None:
+    """Warnings as ``dadhil: ...`` lines on stderr (errors only with --quiet).
+
+    A bus's own notes (a sequence gap, a peer that does not read) are counted in
+    the summaries; they are not news for a person watching a run.
+    """
+    logging.basicConfig(
+        level=logging.ERROR if quiet else logging.WARNING,
+        stream=sys.stderr,
+        format="dadhil: %(message)s",
+    )
+    logging.getLogger("dadhil.bus").setLevel(logging.ERROR)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -366,6 +437,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(emulator_main(args_list[1:], prog="dadhil emulate"))
     parser = build_parser()
     args = parser.parse_args(args_list)
+    _configure_logging(quiet=getattr(args, "quiet", False))
     func: Callable[[argparse.Namespace], int] = args.func
     try:
         return func(args)

@@ -25,6 +25,7 @@ import stat
 import subprocess
 import sys
 import tempfile
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -94,7 +95,8 @@ class HilOptions:
     channel: str | None = None
     bitrate: int | None = None
     bus_kwargs: dict[str, Any] = field(default_factory=dict)  # the controller's can.Bus
-    dashboard: bool = False
+    monitor: bool = False  # a `dadhil monitor` process draws the live view
+    monitor_stderr: int | None = None  # where it draws (None: this process's stderr)
     rt_priority: int = 0
     cpu: int | None = None
     emulator_args: tuple[str, ...] = ()
@@ -139,6 +141,56 @@ def emulator_process(
                 child.kill()
                 child.wait()
         log_file.close()
+
+
+@contextlib.contextmanager
+def monitor_process(
+    interface: str,
+    channel: str,
+    env: dict[str, str],
+    telemetry: Path | None,
+    stderr: int | None = None,
+    bitrate: int | None = None,
+) -> Iterator[subprocess.Popen[bytes]]:
+    """``dadhil monitor`` on the bus, drawing on ``stderr``; stopped on exit.
+
+    The live view is drawn by its own process, so drawing never takes the
+    controller's cycles (the interpreter's lock included).
+    """
+    cmd = [sys.executable, "-m", "dadhil", "monitor", "-i", interface, "-c", channel]
+    if telemetry is not None:
+        cmd += ["--telemetry", str(telemetry)]
+    if bitrate:
+        cmd += ["-b", str(bitrate)]
+    if stderr is not None:
+        cmd += ["--force-terminal"]
+    child = subprocess.Popen(
+        cmd,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=stderr,
+        preexec_fn=die_with_parent,
+    )
+    try:
+        # Its start (imports) must not compete with the nodes' first cycles: wait for it.
+        deadline = time.monotonic() + 30.0
+        while (
+            telemetry is not None
+            and not telemetry.exists()
+            and child.poll() is None
+            and time.monotonic() < deadline
+        ):
+            time.sleep(0.02)
+        yield child
+    finally:
+        if child.poll() is None:
+            child.send_signal(signal.SIGTERM)
+            try:
+                child.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                child.kill()
+                child.wait()
 
 
 def _tail(path: Path, lines: int = 3) -> str:
@@ -234,16 +286,26 @@ def run_hil(opts: HilOptions) -> HilResult:
             if not channel:
                 raise DadhilError("-i given without -c: name the channel too")
         exit_detail = None
-        with emulator_process(
-            scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args
-        ) as child:
+        telemetry = work / "telemetry.sock" if opts.monitor else None
+        with contextlib.ExitStack() as stack:
+            if opts.monitor:  # first: it is ready before the nodes start
+                stack.enter_context(
+                    monitor_process(
+                        interface, channel, env, telemetry, opts.monitor_stderr, opts.bitrate
+                    )
+                )
+            child = stack.enter_context(
+                emulator_process(
+                    scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args
+                )
+            )
             bus = open_bus(interface, channel, opts.bitrate, **bus_kwargs)
             try:
                 loop = run_controller(
                     bus,
                     scenario,
                     options,
-                    dashboard=opts.dashboard,
+                    telemetry=None if telemetry is None else str(telemetry),
                     peer_alive=lambda: child.poll() is None,
                 )
             finally:

@@ -5,8 +5,9 @@ Each wake-up moves events in and frames out, nothing else: **read** a frame
 (:mod:`dadhil.node.supervisor`, which decodes it, steps the controller and
 decides the phase), **write** the frames it returns, and keep the timestamps
 of RUNNING cycles in preallocated arrays. The garbage collector is off while
-the loop runs; the dashboard (:mod:`dadhil.node.dashboard`) draws from
-another thread.
+the loop runs. Nothing is drawn here: a monitor in another process
+(``dadhil monitor``) reads the bus and this node's telemetry
+(:mod:`dadhil.node.telemetry`).
 
 Time: the shell's clock is ``time.perf_counter()`` (monotonic); the frames'
 bus timestamps are ``time.time()`` (the sender's send time on unixcan, the
@@ -25,7 +26,6 @@ import gc
 import logging
 import math
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -47,6 +47,7 @@ from dadhil.node.supervisor import (
     Supervisor,
     SupervisorOptions,
 )
+from dadhil.node.telemetry import TELEMETRY_PERIOD_S, Telemetry
 from dadhil.protocol.encoder import counts_to_rad
 
 log = logging.getLogger("dadhil.node")
@@ -193,6 +194,7 @@ class ControlLoop:
         *,
         supervisor: Supervisor | None = None,
         peer_alive: Callable[[], bool] | None = None,
+        telemetry: Telemetry | None = None,
     ) -> None:
         self.bus = bus
         self.scenario = scenario
@@ -204,6 +206,8 @@ class ControlLoop:
         self._m1, self._m2 = (
             can.Message(arbitration_id=fid, is_extended_id=False, dlc=8) for fid in sup.cmd_ids
         )
+        self.telemetry = telemetry
+        self._telemetry_cycles = max(1, round(TELEMETRY_PERIOD_S / sup.period))
         self._stop: str | None = None
         self._wall_offset = time.time() - time.perf_counter()
         self.safe_wall: float | None = None
@@ -317,6 +321,8 @@ class ControlLoop:
                 send(m2, timeout)
                 if out.cycle is not None:
                     self._record(out, rx, bus_ts, wall)
+                    if self.telemetry is not None and out.cycle.k % self._telemetry_cycles == 0:
+                        self._telemetry(out)
             for frame in out.frames:
                 msg = can.Message(
                     arbitration_id=frame.frame_id, is_extended_id=False, data=frame.data
@@ -327,8 +333,40 @@ class ControlLoop:
                 log.warning("SAFE frames could not be sent: %s", exc)
             else:
                 self._emit(sup.on_send_error(time.perf_counter(), exc))
-        if self.safe_wall is None and any(c.new is Phase.SAFE for c in out.changes):
-            self.safe_wall = time.time()
+        if out.changes:
+            if self.safe_wall is None and any(c.new is Phase.SAFE for c in out.changes):
+                self.safe_wall = time.time()
+            if self.telemetry is not None:
+                self._telemetry(out)
+
+    def _telemetry(self, out: Output) -> None:
+        """A record for the monitor, after the cycle's commands (about 10 per second)."""
+        assert self.telemetry is not None
+        sup = self.supervisor
+        ctrl = sup.controller
+        lg = self.log
+        n = lg.n
+        record: dict[str, Any] = {
+            "phase": sup.phase.value,
+            "cause": None if sup.safe is None else sup.safe.detail,
+            "cycles": n,
+            "lost_encoder_frames": sup.lost_frames,
+            "rejected": sup.rx.stats.rejected,
+        }
+        cycle = out.cycle
+        if cycle is not None and n:
+            t = cycle.k * sup.period
+            record.update(
+                t=t,
+                r=ctrl.reference(t)[0],
+                error_estimate=ctrl.error,
+                disturbance=cycle.disturbance,
+                u=cycle.u,
+                tau1=cycle.tau1,
+                tau2=cycle.tau2,
+                latency_us=(lg.sent[n - 1] - lg.rx[n - 1]) * 1e6,
+            )
+        self.telemetry.send(record)
 
     def _record(self, out: Output, rx: float, bus_ts: float, wall: float) -> None:
         lg = self.log
@@ -420,32 +458,25 @@ def run_controller(
     scenario: Scenario,
     options: LoopOptions,
     *,
-    dashboard: bool = False,
+    telemetry: str | None = None,
     peer_alive: Callable[[], bool] | None = None,
 ) -> ControlLoop:
-    """Run one controller on ``bus`` with signal handling and the optional dashboard.
+    """Run one controller on ``bus`` with signal handling, real-time settings and telemetry.
 
-    Returns the finished loop: ``.summary`` is the :class:`LoopSummary` (its
-    ``cause`` says why it went SAFE), ``.log`` the per-cycle records.
+    ``telemetry``: a Unix socket path a monitor (``dadhil monitor --telemetry``)
+    listens on; drawing never happens in this process. Returns the finished
+    loop: ``.summary`` is the :class:`LoopSummary` (its ``cause`` says why it
+    went SAFE), ``.log`` the per-cycle records.
     """
-    loop = ControlLoop(bus, scenario, options, peer_alive=peer_alive)
+    sender = Telemetry(telemetry) if telemetry else None
+    loop = ControlLoop(bus, scenario, options, peer_alive=peer_alive, telemetry=sender)
     for warning in apply_realtime(options.rt_priority, options.cpu):
         print(f"dadhil: warning: {warning}", file=sys.stderr)
     restore = install_stop_handlers(loop.request_stop)
-    old_switch = sys.getswitchinterval()
-    stop = threading.Event()
-    thread = None
-    if dashboard:
-        from dadhil.node.dashboard import start_dashboard
-
-        sys.setswitchinterval(1e-4)  # the drawing thread must yield the GIL to the loop fast
-        thread = start_dashboard(loop, stop)
     try:
         loop.run()
         return loop
     finally:
-        stop.set()
-        if thread is not None:
-            thread.join(timeout=1.0)
-        sys.setswitchinterval(old_switch)
         restore()
+        if sender is not None:
+            sender.close()

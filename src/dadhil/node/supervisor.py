@@ -656,7 +656,7 @@ class Supervisor:
             return
         if self.safe is None:
             self.safe = Safe(cause, detail, t)
-        log.error("SAFE: %s", detail)
+        log.info("SAFE: %s", detail)  # the caller reports it once, from the summary
         self._set_phase(t, Phase.SAFE)
         self.done = False
         self._disarm(t)
@@ -675,7 +675,7 @@ class Supervisor:
             self._disarm(t)
         if t - self.safe.t >= self.options.safe_window_s - 1e-9:
             if not self.disarm_confirmed and not self.estop_sent:
-                log.error(
+                log.warning(
                     "drives did not confirm the disarm within %.0f ms: ESTOP",
                     self.options.safe_window_s * 1e3,
                 )
