@@ -556,3 +556,26 @@ def test_an_exception_in_the_update_step_enters_safe_with_the_disarm():
     out = b.sup.on_internal_error(b.t, ZeroDivisionError("division by zero in the update"))
     assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.INTERNAL_ERROR
     assert b.rig.commands(out) == ((0.0, DriveMode.DISABLE), (0.0, DriveMode.DISABLE))
+
+
+def test_a_counter_that_wrapped_during_a_stall_is_told_by_bus_time():
+    """Our queue overflowed in a host stall: 17 frames lost, the counter says 1."""
+    b = Bench(duration_s=10.0, encoder_timeout_periods=25)  # hil's stall-tolerant 25 ms
+    b.to_running()
+    wall = 500.0
+    k0 = b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=wall).cycle.k  # type: ignore[union-attr]
+    for _ in range(17):
+        b.rig.encoder()  # sent, never read
+    b.t += 18 * T
+    out = b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=wall + 18 * T)
+    assert out.cycle is not None and out.cycle.k == k0 + 18
+    assert b.sup.lost_frames == 17
+
+
+def test_in_lockstep_the_counter_alone_decides():
+    b = Bench(duration_s=10.0, bus_time_is_plant_time=False, encoder_timeout_periods=10_000)
+    b.to_running()
+    k0 = b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=1.0).cycle.k  # type: ignore[union-attr]
+    b.rig.encoder()  # one lost
+    out = b.sup.on_encoder(b.t + 5.0, b.rig.encoder(), bus_time=1.0 + 5.0)  # a slow host
+    assert out.cycle is not None and out.cycle.k == k0 + 2

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -86,17 +87,47 @@ class DelayedProgress:
         self.close()
 
 
-def _metrics_table(title: str, rows: Sequence[tuple[str, dict[str, Any]]]) -> Table:
+PAPER_TARGETS = {  # the design targets on the packaged `paper` scenario (README)
+    "rmse_rad": 0.008,
+    "rmse_steady_rad": 0.001,
+    "settling_time_s": 0.25,
+    "recovery_time_s": 0.1,
+}
+HIL_STEADY_TARGET = 0.0015  # realtime HIL: the measured delay is not the designed one
+TIMING_TARGETS = {"latency_p50_us": 150.0, "latency_p99_us": 600.0}  # at 1 kHz, realtime
+MISSED_TARGET = 0.001
+
+
+def _metrics_table(
+    title: str,
+    rows: Sequence[tuple[str, dict[str, Any]]],
+    targets: dict[str, float] | None = None,
+) -> Table:
     from dadhil.app.report import METRIC_COLUMNS, fmt_metric
 
     table = Table(title=title)
     table.add_column("design")
     for _, header, _ in METRIC_COLUMNS:
-        table.add_column(header, justify="right")
+        table.add_column(escape(header), justify="right")  # "[rad]" is not rich markup
     for label, metrics in rows:
         cells = (fmt_metric(k, metrics.get(k), metrics) for k, _, _ in METRIC_COLUMNS)
-        table.add_row(label, *cells)
+        table.add_row(escape(label), *cells)
+    if targets:
+        table.add_row(
+            "target",
+            *(f"<= {targets[k]:g}" if k in targets else "" for k, _, _ in METRIC_COLUMNS),
+            style="dim",
+        )
     return table
+
+
+def _targets(
+    scenario_name: str, *, hil: bool = False, duration_s: float | None = None
+) -> dict[str, float] | None:
+    """The targets of the packaged `paper` scenario, for a run of its whole 10 s."""
+    if scenario_name != "paper" or (duration_s is not None and abs(duration_s - 10.0) > 1e-6):
+        return None
+    return {**PAPER_TARGETS, "rmse_steady_rad": HIL_STEADY_TARGET} if hil else PAPER_TARGETS
 
 
 def _stdout_console() -> Console:
@@ -133,12 +164,20 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if not args.quiet:
         c = scenario.controller
         label = f"{c.drive}, {c.law}" + (f", observer {c.observer}" if c.law == "regulator" else "")
+        if args.design == "best":
+            label = f"best design ({label})"
         console = _stdout_console()
-        console.print(_metrics_table(f"dadhil sim: {scenario.name}", [(label, result.metrics)]))
+        table = _metrics_table(
+            f"dadhil sim: {scenario.name}", [(label, result.metrics)], _targets(scenario.name)
+        )
+        console.print(table)
         console.print(
             f"simulated {scenario.duration_s:g} s in {result.wall_s:.3f} s "
             f"({result.realtime_factor:.0f}x real time)"
         )
+        for what, path in (("summary", args.json), ("plot", args.plot)):
+            if path:
+                console.print(f"wrote {what} to {path}")
     return 0
 
 
@@ -152,39 +191,63 @@ def cmd_compare(args: argparse.Namespace) -> int:
     if not args.quiet:
         console = _stdout_console()
         rows = [(v.label, r.metrics) for v, r in results.values()]
-        console.print(_metrics_table(f"dadhil compare: {scenario.name}", rows))
+        console.print(
+            _metrics_table(f"dadhil compare: {scenario.name}", rows, _targets(scenario.name))
+        )
         console.print(f"wrote {out / 'compare.md'}, {out / 'compare.json'}, {out / 'compare.png'}")
     return 0
 
 
 def _timing_table(summary: dict[str, Any]) -> Table:
-    table = Table(title="timing")
+    """How the loop kept time, with the targets; a lockstep run shows no wall-clock figures."""
+    lockstep = summary.get("timing") == "lockstep"
+    table = Table(title="timing (lockstep: no wall-clock figures)" if lockstep else "timing")
     table.add_column("metric")
     table.add_column("value", justify="right")
-    rows = [
-        ("cycles", "cycles", "{:d}"),
-        ("latency p50 (us)", "latency_p50_us", "{:.0f}"),
-        ("latency p99 (us)", "latency_p99_us", "{:.0f}"),
-        ("latency max (us)", "latency_max_us", "{:.0f}"),
-        ("missed cycles", "missed_cycles", "{:d}"),
-        ("encoder interval p50 (us)", "enc_interval_p50_us", "{:.0f}"),
-        ("encoder jitter p99 (us)", "enc_jitter_p99_us", "{:.0f}"),
-        ("command jitter p99 (us)", "cmd_jitter_p99_us", "{:.0f}"),
-        ("lost encoder frames", "lost_encoder_frames", "{:d}"),
-    ]
-    for label, key, pattern in rows:
-        if key in summary and summary[key] is not None:
-            table.add_row(label, pattern.format(summary[key]))
+    table.add_column("target", justify="right", style="dim")
+    cycles = summary.get("cycles") or 0
+    rate_ok = abs((summary.get("rate_hz") or 0) - 1000.0) < 1e-6
+    rows = [("cycles", "cycles", "{:d}", "")]
+    if not lockstep:
+        rows += [
+            ("latency p50 [us]", "latency_p50_us", "{:.0f}", "latency_p50_us"),
+            ("latency p99 [us]", "latency_p99_us", "{:.0f}", "latency_p99_us"),
+            ("latency max [us]", "latency_max_us", "{:.0f}", ""),
+            ("encoder interval p50 [us]", "enc_interval_p50_us", "{:.0f}", ""),
+            ("encoder jitter p99 [us]", "enc_jitter_p99_us", "{:.0f}", ""),
+            ("command jitter p99 [us]", "cmd_jitter_p99_us", "{:.0f}", ""),
+        ]
+    rows += [("lost encoder frames", "lost_encoder_frames", "{:d}", "")]
+    for label, key, pattern, target in rows:
+        if summary.get(key) is not None:
+            goal = f"<= {TIMING_TARGETS[target]:g}" if target and rate_ok else ""
+            table.add_row(escape(label), pattern.format(summary[key]), goal)
+    if not lockstep and summary.get("missed_cycles") is not None:
+        missed = summary["missed_cycles"]
+        share = 100.0 * missed / cycles if cycles else 0.0
+        goal = f"<= {100 * MISSED_TARGET:g} %" if rate_ok else ""
+        table.add_row("missed cycles", f"{missed} ({share:.3f} %)", goal)
+    if summary.get("encoder_timeout_us") is not None:
+        table.add_row(
+            escape("encoder timeout [ms]"), f"{summary['encoder_timeout_us'] / 1e3:g}", ""
+        )
     rejected = summary.get("rejected") or {}
-    table.add_row("rejected frames", ", ".join(f"{k} {v}" for k, v in rejected.items() if v) or "0")
+    text = ", ".join(f"{k} {v}" for k, v in rejected.items() if v) or "0"
+    table.add_row("rejected frames", text, "")
     return table
 
 
 def _print_loop_summary(title: str, summary: dict[str, Any]) -> None:
     console = _stdout_console()
     if "rmse_rad" in summary:
-        console.print(_metrics_table(title, [(summary.get("drive", ""), summary)]))
+        label = f"{summary.get('drive', '')} drive, observer {summary.get('observer', '')}"
+        targets = _targets(
+            str(summary.get("scenario")), hil=True, duration_s=summary.get("duration_s")
+        )
+        console.print(_metrics_table(title, [(label, summary)], targets))
     console.print(_timing_table(summary))
+    phase = summary.get("phase")
+    console.print(f"ended: {phase}")  # a SAFE cause follows once, as the fault line
 
 
 def _run_scenario(args: argparse.Namespace) -> Scenario:
@@ -251,6 +314,8 @@ def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> in
         save_json(Path(args.json), summary)
     if not args.quiet:
         _print_loop_summary(title, summary)
+        if args.json:
+            _stdout_console().print(f"wrote the summary to {args.json}")
     if summary.get("cause"):
         print(f"dadhil: fault: {summary['cause']}", file=sys.stderr)
         return EXIT_FAULT

@@ -83,6 +83,7 @@ class LoopOptions:
                 encoder_timeout_periods=encoder_timeout_periods(
                     encoder_timeout_ms, scenario.period_s, scenario.emulator.timing
                 ),
+                bus_time_is_plant_time=scenario.emulator.timing == "realtime",
             ),
             rt_priority=rt_priority,
             cpu=cpu,

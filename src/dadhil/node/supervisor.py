@@ -145,6 +145,7 @@ class SupervisorOptions:
     safe_window_s: float = 0.05  # drives must confirm the disarm within this
     heartbeat_period_s: float = 0.1
     stop_cycles: int = 3  # DISABLE cycles of STOPPING
+    bus_time_is_plant_time: bool = True  # realtime: frames' bus times follow the plant's clock
 
 
 class Frame(NamedTuple):
@@ -455,7 +456,7 @@ class Supervisor:
             counts, _vel, _status = self._unpack_enc(data)
         except CounterJumpError as exc:
             self._reject(t, "ENC_POS", exc)
-            lost = self._frames_lost(data)
+            lost = self._frames_lost(data, bus_time)
             self._encoder_tick(t, bus_time)
             if self.phase is not Phase.SAFE:
                 self._cycle(t, None, lost)
@@ -465,7 +466,7 @@ class Supervisor:
             if self.phase not in (Phase.SAFE, Phase.STOPPED):
                 self._hold()
             return
-        lost = self._frames_lost(data)
+        lost = self._frames_lost(data, bus_time)
         self._encoder_tick(t, bus_time)
         if self.phase is not Phase.SAFE:
             self._cycle(t, counts, lost)
@@ -606,14 +607,26 @@ class Supervisor:
         self.last_encoder_bus = bus_time
         self._k_enc += 1
 
-    def _frames_lost(self, data: bytes | bytearray) -> int:
-        """ENC_POS frames lost before this one (its CRC checked), from the alive counter."""
+    def _frames_lost(self, data: bytes | bytearray, bus_time: float | None) -> int:
+        """ENC_POS frames lost before this one (its CRC checked).
+
+        The alive counter tells the loss modulo 16; when the bus's timestamps
+        follow the plant's clock (realtime), the bus time since the last valid
+        frame tells how many times 16 more went missing (a receiver's queue
+        that overflowed during a host stall). Lockstep has no such clock: the
+        counter alone decides there.
+        """
         counter = self._enc_counter(data)
         last = self._last_counter
         self._last_counter = counter
         if last is None:
             return 0
         lost = max(0, (counter - last) % 16 - 1)
+        prev = self.last_encoder_bus
+        if self.options.bus_time_is_plant_time and bus_time is not None and prev is not None:
+            periods = round((bus_time - prev) / self.period)
+            if periods - 1 >= lost + 8:  # about 16 more: the counter wrapped
+                lost += 16 * round((periods - 1 - lost) / 16)
         if lost:
             self.sequence_gaps += 1
             self.lost_frames += lost
