@@ -105,7 +105,7 @@ def _metrics_table(
 ) -> Table:
     from dadhil.app.report import METRIC_COLUMNS, fmt_metric
 
-    table = Table(title=title)
+    table = Table(title=escape(title))
     table.add_column("design")
     for _, header, _ in METRIC_COLUMNS:
         table.add_column(escape(header), justify="right")  # "[rad]" is not rich markup
@@ -154,6 +154,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         changes["law"] = args.law
     if changes:
         scenario = scenario.with_controller(**changes)
+    _check_outputs(args)
     with DelayedProgress(not args.quiet) as bar:
         result = simulate(scenario, progress=lambda f: bar.update("simulating", f))
     summary = result.summary()
@@ -272,6 +273,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from dadhil.node.loop import LoopOptions, run_controller
 
     _check_run_args(args)
+    _check_outputs(args)
     scenario = _run_scenario(args)
     options = LoopOptions.for_run(
         scenario,
@@ -322,6 +324,16 @@ def _finish(args: argparse.Namespace, title: str, summary: dict[str, Any]) -> in
     return 0
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """A bad --json or --plot path is refused now, not after the run it would lose."""
+    from dadhil.app.report import PLOT_SUFFIXES, check_output_file
+
+    if getattr(args, "json", None):
+        check_output_file(Path(args.json), "JSON")
+    if getattr(args, "plot", None):
+        check_output_file(Path(args.plot), "plot", PLOT_SUFFIXES)
+
+
 def _wants_monitor(args: argparse.Namespace) -> bool:
     """A live view (``dadhil monitor`` in its own process) on a terminal, unless --quiet."""
     return not args.quiet and sys.stderr.isatty()
@@ -354,6 +366,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
     from firmware_sim.faults import plan_faults
 
     _check_run_args(args)
+    _check_outputs(args)
     if (args.interface is None) != (args.channel is None):
         raise DadhilError("give both -i and -c, or neither (a private unixcan bus)")
     scenario = _run_scenario(args)

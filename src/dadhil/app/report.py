@@ -1,22 +1,35 @@
 """Tables, plots and the ablation study: what ``dadhil sim`` and ``dadhil compare`` show.
 
 Imperative shell around :mod:`dadhil.app.sim` and :mod:`dadhil.control.metrics`: it runs
-simulations, formats their metrics and writes files. Plots use matplotlib's
-Agg backend, so no display is needed.
+simulations, formats their metrics and writes files. Plots are drawn on a bare
+matplotlib ``Figure`` (the Agg canvas, no pyplot), so no display is needed and a
+caller's own pyplot backend is left alone.
+
+Every file is written through a temporary file beside it and renamed into place, so
+a failed write leaves neither a half file nor the temporary one. A path given for a
+file must name a file in an existing directory: a missing directory is reported,
+never created (``run_compare``'s output directory is one the user asked for, and
+is created). :func:`check_output_file` is that check, for callers that want to
+refuse a bad path before a long run rather than after it.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dadhil.app.sim import SimResult, simulate
 from dadhil.config import Scenario
+from dadhil.errors import DadhilError
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 PAPER_RMSE = 0.18
 PAPER_SETTLING_S = 2.4
@@ -29,6 +42,19 @@ METRIC_COLUMNS = (
     ("max_abs_error_rad", "max |e| [rad]", "{:.4f}"),
     ("gap_crossings", "gap crossings", "{:d}"),
 )
+"""(metrics key, column title, format): plain text, shared by the terminal table and
+:func:`compare_markdown` (which escapes it with :func:`md_cell`)."""
+
+PLOT_SUFFIXES = (".png", ".svg", ".pdf")
+"""File types :func:`plot_run` and :func:`plot_compare` write, chosen by the suffix."""
+
+ENVELOPE_WINDOW_S = 0.02
+"""Window of the running maximum of |e| that ``compare.png`` draws on its log axis."""
+
+# Okabe-Ito: distinct for the common colour-vision deficiencies and in greyscale print.
+_COLOURS = ("#E69F00", "#D55E00", "#000000", "#0072B2", "#CC79A7", "#009E73", "#56B4E9")
+_BAND_COLOUR = "#7f7f7f"
+_EVENT_COLOUR = "#8b0000"
 
 
 def fmt_metric(key: str, value: Any, metrics: dict[str, Any] | None = None) -> str:
@@ -45,6 +71,11 @@ def fmt_metric(key: str, value: Any, metrics: dict[str, Any] | None = None) -> s
                 return "never" if key in ("settling_time_s", "recovery_time_s") else "-"
             return pattern.format(value)
     return str(value)
+
+
+def md_cell(text: str) -> str:
+    """``text`` as one GitHub-flavoured Markdown table cell: a bare ``|`` would split it."""
+    return text.replace("\\", "\\\\").replace("|", "\\|")
 
 
 @dataclass(frozen=True)
@@ -80,84 +111,377 @@ def ablation_variants(scenario: Scenario) -> list[Variant]:
     return variants
 
 
+# ------------------------------------------------------------------ writing files
+
+
+def check_output_file(path: Path, what: str, suffixes: Collection[str] = ()) -> None:
+    """Refuse ``path`` as a file to write (``what`` names it: "JSON", "plot").
+
+    Raises :class:`~dadhil.errors.DadhilError`, one line naming the path, when it is a
+    directory, when its directory does not exist (it is not created) or, with
+    ``suffixes`` (lower case, with the dot), when its suffix is not one of them.
+    """
+    if path.is_dir():
+        raise DadhilError(f"{path}: cannot write {what}: it is a directory")
+    parent = path.parent
+    if not parent.is_dir():
+        reason = "is not a directory" if parent.exists() else "does not exist"
+        raise DadhilError(f"{path}: cannot write {what}: directory {parent} {reason}")
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise DadhilError(
+            f"{path}: cannot write {what}: the name must end in {_one_of(sorted(suffixes))}"
+        )
+
+
+def _one_of(words: Sequence[str]) -> str:
+    return words[0] if len(words) == 1 else f"{', '.join(words[:-1])} or {words[-1]}"
+
+
+def _write_replacing(path: Path, what: str, write: Callable[[Path], object]) -> None:
+    """``write`` a temporary file beside ``path``, then rename it over ``path``.
+
+    On any failure (``KeyboardInterrupt`` included) the temporary file is removed;
+    an ``OSError`` becomes one :class:`~dadhil.errors.DadhilError` line naming
+    ``path`` (not the temporary name).
+    """
+    check_output_file(path, what)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        write(tmp)
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise DadhilError(f"{path}: cannot write {what} ({exc.strerror or exc})") from None
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_text(path: Path, text: str, what: str) -> None:
+    """Write ``text`` (UTF-8) to ``path``, replacing it whole or not at all."""
+    _write_replacing(path, what, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
 def save_json(path: Path, payload: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n", encoding="utf-8")
-    tmp.replace(path)
+    """Write ``payload`` as indented JSON to ``path``, replacing it whole or not at all.
+
+    The payload is serialised first, so one that is not JSON-ready fails (``TypeError``,
+    ``ValueError``) before anything is written.
+    """
+    text = json.dumps(payload, indent=2, sort_keys=False) + "\n"
+    write_text(path, text, "JSON")
+
+
+def _save_figure(fig: Figure, path: Path) -> None:
+    """Save ``fig`` in the format its suffix names (checked by the plot functions first)."""
+    fmt = path.suffix.lower().lstrip(".")
+    _write_replacing(path, "plot", lambda tmp: fig.savefig(tmp, format=fmt, dpi=110))
+
+
+# ------------------------------------------------------------------ plots
+
+
+def _figure(rows: int, height: float) -> tuple[Figure, list[Axes]]:
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, height), layout="constrained")
+    axes = fig.subplots(rows, 1, squeeze=False)[:, 0]
+    return fig, list(axes)
+
+
+def _design_label(scenario: Scenario) -> str:
+    c = scenario.controller
+    if c.law == "pid":
+        return f"{c.drive} drive, PID"
+    observer = "no observer" if c.observer == "none" else f"{c.observer.capitalize()} observer"
+    return f"{c.drive} drive, regulator, {observer}"
+
+
+def _mark_load_steps(axes: Sequence[Axes], scenario: Scenario, t_end: float) -> None:
+    """A vertical line and its torque at every load step inside the run, on every panel."""
+    for ev in scenario.disturbances:
+        if ev.time_s > t_end:
+            continue
+        for ax in axes:
+            ax.axvline(ev.time_s, color=_EVENT_COLOUR, ls="--", lw=1.0, zorder=1)
+            ax.annotate(
+                f" load step {ev.torque_nm:+g} N m",
+                xy=(ev.time_s, 1.0),
+                xycoords=ax.get_xaxis_transform(),
+                xytext=(2, -2),
+                textcoords="offset points",
+                ha="left",
+                va="top",
+                fontsize=8,
+                color=_EVENT_COLOUR,
+                bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
+                zorder=5,
+            )
+
+
+def _shade_band(ax: Axes, band: float, label: str | None = None) -> None:
+    ax.axhspan(-band, band, color=_BAND_COLOUR, alpha=0.15, lw=0, zorder=0, label=label)
+    for y in (-band, band):
+        ax.axhline(y, color=_BAND_COLOUR, ls=":", lw=0.9, zorder=0)
+
+
+def _metric_text(key: str, metrics: dict[str, Any], unit: str) -> str:
+    """A metric as a phrase: "0.134 s", or "never" / "-" without the unit."""
+    value = metrics.get(key)
+    if key == "recovery_time_s" and value == 0.0:
+        return "0 s (e stayed in the band)"
+    text = fmt_metric(key, value, metrics)
+    return f"{text} {unit}" if value is not None else text
+
+
+def _legend_above(ax: Axes) -> None:
+    """The legend in the title row, right-aligned, where no data is."""
+    ax.legend(
+        loc="lower right", bbox_to_anchor=(1.0, 1.0), ncols=3, fontsize=8, frameon=False,
+        borderaxespad=0.1,
+    )  # fmt: skip
 
 
 def plot_run(result: SimResult, path: Path) -> None:
-    """Angle and reference, tracking error, drive torques and disturbance estimate."""
-    import matplotlib
+    """One run at a glance, in five panels sharing the time axis.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(4, 1, figsize=(9, 10), sharex=True)
+    Angle and reference; the tracking error over its whole range; a zoom on the 2 %
+    settling band with the settling time; the two drive commands; the observer's
+    disturbance estimate. Every load step is a labelled vertical line on every panel.
+    ``path`` must end in one of :data:`PLOT_SUFFIXES` and be in an existing directory.
+    """
+    check_output_file(path, "plot", PLOT_SUFFIXES)
+    sc = result.scenario
+    m = result.metrics
     t = result.t
-    axes[0].plot(t, result.reference, "k--", lw=1, label="r")
-    axes[0].plot(t, result.theta, lw=1.2, label="theta")
-    axes[0].set_ylabel("angle [rad]")
-    axes[0].legend(loc="upper right")
-    axes[1].plot(t, result.error * 1e3, lw=0.8)
-    band = result.metrics.get("band_rad", 0.0) * 1e3
-    axes[1].axhline(band, color="grey", ls=":", lw=0.8)
-    axes[1].axhline(-band, color="grey", ls=":", lw=0.8)
-    axes[1].set_ylabel("e = theta - r [mrad]")
-    axes[1].set_ylim(-3 * max(band, 1e-3), 3 * max(band, 1e-3))
-    axes[2].plot(t, result.tau1, lw=0.8, label="tau1")
-    axes[2].plot(t, result.tau2, lw=0.8, label="tau2")
-    axes[2].set_ylabel("command [N m]")
-    axes[2].legend(loc="upper right")
-    axes[3].plot(t, result.disturbance, lw=0.8)
-    axes[3].set_ylabel("d estimate [rad/s^2]")
-    axes[3].set_xlabel("t [s]")
-    c = result.scenario.controller
-    fig.suptitle(f"{result.scenario.name}: {c.drive} drive, {c.law}, observer {c.observer}")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    e_mrad = result.error * 1e3
+    band = float(m.get("band_rad") or 0.0) * 1e3
+    fig, axes = _figure(5, 13.0)
+    for ax in axes[1:]:
+        ax.sharex(axes[0])
+
+    ax = axes[0]
+    ax.plot(t, result.reference, color="black", ls="--", lw=1.0, label="reference r")
+    ax.plot(t, result.theta, color=_COLOURS[3], lw=1.3, alpha=0.9, label="load angle θ")
+    ax.set_ylabel("angle [rad]")
+    ax.set_title("load angle θ and reference r", loc="left", fontsize=10)
+    _legend_above(ax)
+
+    ax = axes[1]
+    if band > 0:
+        _shade_band(ax, band, f"2 % settling band, ±{band:g} mrad")
+    ax.plot(t, e_mrad, color=_COLOURS[3], lw=1.0)
+    ax.axhline(0.0, color="black", lw=0.5, zorder=0)
+    lo, hi = min(float(e_mrad.min()), -band), max(float(e_mrad.max()), band)
+    pad = 0.06 * max(hi - lo, 1e-3)
+    ax.set_ylim(lo - pad, hi + pad)
+    ax.set_ylabel("e [mrad]")
+    peak = float(np.max(np.abs(e_mrad)))
+    ax.set_title(
+        f"tracking error e = θ − r, full range (max |e| {peak:.3g} mrad)", loc="left", fontsize=10
+    )
+    _legend_above(ax)
+
+    ax = axes[2]
+    if band > 0:
+        zoom = 1.5 * band
+        _shade_band(ax, band)
+        what = f"the ±{band:g} mrad settling band"
+    else:  # no band (a constant reference that starts on target): zoom on the second half
+        zoom = 1.2 * max(float(np.max(np.abs(e_mrad[t >= t[-1] / 2]))), 1e-3)
+        what = "the second half"
+    ax.plot(t, e_mrad, color=_COLOURS[3], lw=1.0)
+    ax.axhline(0.0, color="black", lw=0.5, zorder=0)
+    ax.set_ylim(-zoom, zoom)
+    ax.set_ylabel("e [mrad] (zoom)")
+    settle = m.get("settling_time_s")
+    ax.set_title(
+        f"zoom on {what}: settling {_metric_text('settling_time_s', m, 's')}"
+        + (" (clipped: see the full-range panel)" if peak > zoom else ""),
+        loc="left",
+        fontsize=10,
+    )
+    if settle is not None and band > 0:
+        ax.axvline(settle, color="black", ls=":", lw=1.0)
+        ax.annotate(
+            f" settled {settle:.3f} s",
+            xy=(settle, 0.0),
+            xycoords=ax.get_xaxis_transform(),
+            xytext=(2, 3),
+            textcoords="offset points",
+            fontsize=8,
+        )
+
+    ax = axes[3]
+    ax.plot(t, result.tau1, color=_COLOURS[0], lw=0.9, label="motor 1 (τ1)")
+    ax.plot(t, result.tau2, color=_COLOURS[5], lw=0.9, alpha=0.9, label="motor 2 (τ2)")
+    ax.set_ylabel("command [N m]")
+    ax.set_title("drive torque commands (motor side)", loc="left", fontsize=10)
+    _legend_above(ax)
+
+    ax = axes[4]
+    c = sc.controller
+    has_observer = c.law == "regulator" and c.observer != "none"
+    ax.plot(t, result.disturbance, color=_COLOURS[4], lw=0.9)
+    ax.set_ylabel("d estimate [rad/s²]")
+    ax.set_title(
+        "observer's estimate of the lumped disturbance d"
+        if has_observer
+        else "disturbance estimate: none (this design has no observer)",
+        loc="left",
+        fontsize=10,
+    )
+    ax.set_xlabel("t [s]")
+    for ax in axes[:-1]:
+        ax.tick_params(labelbottom=False)
+    for ax in axes:
+        ax.grid(True, lw=0.4, alpha=0.5)
+    axes[0].set_xlim(float(t[0]), max(sc.duration_s, float(t[-1])))
+    _mark_load_steps(axes, sc, float(t[-1]))
+    fig.suptitle(
+        f"dadhil sim, scenario {sc.name}: {_design_label(sc)}\n"
+        f"RMSE {_metric_text('rmse_rad', m, 'rad')}, "
+        f"settling {_metric_text('settling_time_s', m, 's')}"
+        + (
+            f", recovery after the load step {_metric_text('recovery_time_s', m, 's')}"
+            if m.get("load_steps")
+            else ""
+        ),
+        fontsize=11,
+    )
+    _save_figure(fig, path)
+
+
+def _envelope(abs_e: np.ndarray, window: int) -> np.ndarray:
+    """Running maximum over ``window`` samples, centred (zero crossings of e dropped)."""
+    from scipy.ndimage import maximum_filter1d
+
+    return np.asarray(maximum_filter1d(abs_e, size=max(1, window), mode="nearest"))
+
+
+def _linestyle(res: SimResult) -> str | tuple[float, tuple[float, ...]]:
+    c = res.scenario.controller
+    if c.law == "pid":
+        return "-."
+    if c.observer == "none":
+        return (0, (5, 2)) if c.drive == "dual" else (0, (2, 1.5))
+    return "-"
 
 
 def plot_compare(results: dict[str, tuple[Variant, SimResult]], path: Path) -> None:
-    """|e(t)| of every variant on a log scale: the paper's Figure 5, made honest."""
-    import matplotlib
+    """|e(t)| of every variant on a log axis, and a linear zoom on the second half.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    The top panel draws the running maximum of |e| over :data:`ENVELOPE_WINDOW_S`: on
+    a log axis every zero crossing of e would otherwise be a spike to nothing and the
+    traces a lawn. Traces are drawn worst first, so the best (lowest) lie on top; the
+    designs without an observer are dashed, the PID dash-dotted. The zoom's limits
+    follow the designs that settle; the others leave it, and the title says so.
+    ``path`` must end in one of :data:`PLOT_SUFFIXES` and be in an existing directory.
+    """
+    check_output_file(path, "plot", PLOT_SUFFIXES)
+    if not results:
+        raise DadhilError("plot_compare: no results to plot")
+    runs = list(results.values())
+    scenario = runs[0][1].scenario
+    band = float(runs[0][1].metrics.get("band_rad") or 0.0)
+    band_label = f"2 % settling band ({band * 1e3:g} mrad)"
+    styles: dict[str, dict[str, Any]] = {
+        v.key: {
+            "color": _COLOURS[i % len(_COLOURS)],
+            "ls": _linestyle(r),
+            "lw": 1.6 if r.scenario.controller.observer == "none" else 1.3,
+        }
+        for i, (v, r) in enumerate(runs)
+    }
+    # Worst steady state first: the smallest errors end on top, where nothing covers them.
+    order = sorted(runs, key=lambda vr: -float(vr[1].metrics.get("rmse_steady_rad") or 0.0))
 
-    fig, axes = plt.subplots(2, 1, figsize=(10, 8))
-    for variant, res in results.values():
-        err = np.abs(res.error)
-        axes[0].semilogy(res.t, np.maximum(err, 1e-6), lw=0.8, label=variant.label)
-        half = res.t >= res.t[-1] / 2
-        axes[1].plot(res.t[half], res.error[half] * 1e3, lw=0.8, label=variant.label)
-    any_res = next(iter(results.values()))[1]
-    band = any_res.metrics.get("band_rad", 0.0)
-    axes[0].axhline(band, color="grey", ls=":", lw=0.8, label="settling band")
-    axes[0].set_ylabel("|theta - r| [rad]")
-    axes[0].set_ylim(1e-5, 1.0)
-    axes[0].legend(fontsize=8, loc="upper right")
-    axes[0].set_title(f"{any_res.scenario.name}: tracking error, whole run")
-    # Zoom on the designs that settle: the ones without an observer would flatten the rest.
-    settled = [r.metrics["rmse_steady_rad"] for _, r in results.values()]
-    small = [v for v in settled if v < band] or settled
-    lim = max(4.0 * max(small) * 1e3, 0.5)
-    axes[1].set_ylim(-lim, lim)
-    axes[1].set_ylabel("theta - r [mrad] (clipped)")
-    axes[1].set_xlabel("t [s]")
-    axes[1].set_title("second half (steady state; backlash shows here)")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    fig, (top, zoom) = _figure(2, 9.5)
+    lows, highs = [], []
+    for z, (v, r) in enumerate(order):
+        window = round(ENVELOPE_WINDOW_S / r.scenario.period_s)
+        env = _envelope(np.abs(r.error), window)
+        positive = env[env > 0]
+        if positive.size:
+            lows.append(float(positive.min()))
+            highs.append(float(positive.max()))
+        top.plot(
+            r.t, np.maximum(env, 1e-12), alpha=0.9, zorder=2 + z, label=v.label, **styles[v.key]
+        )
+    lo = min(lows + ([band] if band > 0 else [])) if lows else 1e-6
+    hi = max(highs + ([band] if band > 0 else [])) if highs else 1.0
+    top.set_yscale("log")
+    top.set_ylim(lo / 1.6, hi * 1.6)
+    if band > 0:
+        top.axhline(band, color="black", ls=":", lw=1.0, zorder=1, label=band_label)
+    top.set_ylabel(f"|e| [rad], running max over {ENVELOPE_WINDOW_S * 1e3:g} ms")
+    top.set_title(
+        f"scenario {scenario.name}: tracking error |e| = |θ − r| of each design, whole run "
+        "(log scale)",
+        loc="left",
+        fontsize=10,
+    )
+
+    t_end = float(runs[0][1].t[-1])
+    half_t = t_end / 2
+    peaks: dict[str, float] = {}
+    for z, (v, r) in enumerate(order):
+        half = r.t >= half_t
+        e_half = r.error[half] * 1e3
+        peaks[v.key] = float(np.max(np.abs(e_half))) if e_half.size else 0.0
+        zoom.plot(r.t[half], e_half, alpha=0.9, zorder=2 + z, **styles[v.key])
+    steady = {v.key: float(r.metrics.get("rmse_steady_rad") or 0.0) for v, r in runs}
+    settled = [peaks[k] for k, s in steady.items() if band <= 0 or s < band] or list(peaks.values())
+    lim = max(1.15 * max(settled), 0.05)
+    zoom.set_ylim(-lim, lim)
+    zoom.set_xlim(half_t - 0.01 * t_end, max(scenario.duration_s, t_end))
+    zoom.axhline(0.0, color="black", lw=0.5, zorder=0)
+    if 0 < band * 1e3 < lim:
+        _shade_band(zoom, band * 1e3)
+    off = [v.label for v, _ in runs if peaks[v.key] > lim]
+    if band * 1e3 >= lim:
+        note = f"the {band * 1e3:g} mrad band is beyond these axes"
+    else:
+        note = "grey: the settling band"
+    zoom.set_ylabel("e [mrad] (zoom)")
+    zoom.set_xlabel("t [s]")
+    zoom.set_title(
+        f"second half, zoom to ±{lim:.2g} mrad: steady state, backlash and load-step response"
+        f" ({note})" + (f"\noff scale (see above): {'; '.join(off)}" if off else ""),
+        loc="left",
+        fontsize=10,
+    )
+    for ax in (top, zoom):
+        ax.grid(True, which="major", lw=0.4, alpha=0.5)
+    top.set_xlim(float(runs[0][1].t[0]), max(scenario.duration_s, t_end))
+    _mark_load_steps([top], scenario, t_end)
+    _mark_load_steps([zoom], scenario, t_end)
+    handles, labels = top.get_legend_handles_labels()
+    by_label = dict(zip(labels, handles, strict=True))
+    keep = [v.label for v, _ in runs] + ([band_label] if band > 0 else [])
+    fig.legend(
+        [by_label[k] for k in keep],
+        keep,
+        loc="outside lower center",
+        ncols=2,
+        fontsize=9,
+        frameon=False,
+    )
+    _save_figure(fig, path)
+
+
+# ------------------------------------------------------------------ the ablation study
 
 
 def compare_markdown(scenario: Scenario, results: dict[str, tuple[Variant, SimResult]]) -> str:
+    """``compare.md``: the scenario, one GitHub-flavoured table row per design, notes."""
     ref = scenario.reference
     events = ", ".join(f"{e.torque_nm:g} N m at {e.time_s:g} s" for e in scenario.disturbances)
+
+    def row(first: str, cells: Sequence[str]) -> str:
+        return "| " + " | ".join(md_cell(c) for c in (first, *cells)) + " |"
+
+    paper = {"rmse_rad": f"{PAPER_RMSE:g}", "settling_time_s": f"{PAPER_SETTLING_S:g}"}
     lines = [
         f"# Ablation on scenario `{scenario.name}`",
         "",
@@ -168,15 +492,17 @@ def compare_markdown(scenario: Scenario, results: dict[str, tuple[Variant, SimRe
         f"command delay, truth plant at {1 / scenario.plant.step_s:g} Hz. "
         "Errors are e = theta - r in rad; the settling band is 2 % of the reference amplitude.",
         "",
-        "| design | " + " | ".join(title for _, title, _ in METRIC_COLUMNS) + " |",
+        row("design", [title for _, title, _ in METRIC_COLUMNS]),
         "| --- | " + " | ".join("---:" for _ in METRIC_COLUMNS) + " |",
     ]
     for variant, res in results.values():
         cells = [fmt_metric(k, res.metrics.get(k), res.metrics) for k, _, _ in METRIC_COLUMNS]
-        lines.append(f"| {variant.label} | " + " | ".join(cells) + " |")
+        lines.append(row(variant.label, cells))
     lines.append(
-        f"| the paper's own figures (no reference, no units given) | {PAPER_RMSE:g} | - | "
-        f"{PAPER_SETTLING_S:g} | - | - | - |"
+        row(
+            "the paper's own figures (no reference, no units given)",
+            [paper.get(k, "-") for k, _, _ in METRIC_COLUMNS],
+        )
     )
     ctrl = scenario.controller
     lines += [
@@ -211,14 +537,25 @@ def run_compare(
     out_dir: Path,
     progress: Callable[[str, float], None] | None = None,
 ) -> dict[str, tuple[Variant, SimResult]]:
-    """Run every variant, write compare.md, compare.json and compare.png into ``out_dir``."""
+    """Run every variant, write compare.md, compare.json and compare.png into ``out_dir``.
+
+    ``out_dir`` is created (with its parents) if missing; it is refused before any run
+    when it exists and is not a directory.
+    """
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DadhilError(f"{out_dir}: cannot write the comparison: not a directory")
     results: dict[str, tuple[Variant, SimResult]] = {}
     for variant in ablation_variants(scenario):
         sc = scenario.with_controller(**variant.changes)
         cb = None if progress is None else (lambda f, v=variant: progress(v.label, f))
         results[variant.key] = (variant, simulate(sc, progress=cb))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "compare.md").write_text(compare_markdown(scenario, results), encoding="utf-8")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise DadhilError(
+            f"{out_dir}: cannot create the output directory ({exc.strerror or exc})"
+        ) from None
+    write_text(out_dir / "compare.md", compare_markdown(scenario, results), "Markdown table")
     payload = {
         "scenario": scenario.name,
         "paper": {"rmse": PAPER_RMSE, "settling_time_s": PAPER_SETTLING_S},
