@@ -21,7 +21,21 @@ Behaviour (docs/design.md §4.6, DBC comments of DRVx_STATUS)
       valid controller heartbeat came for ``heartbeat_watchdog_s`` (counted
       from the later of the last heartbeat and the arming, so arming does not
       need a heartbeat first); ``ESTOP`` on any valid ESTOP frame, in any
-      state; any other bit by injection (:meth:`DriveFirmware.inject`).
+      state; ``PROTOCOL`` on a burst of rejected commands (below); any other
+      bit by injection (:meth:`DriveFirmware.inject`).
+    * E2E burst, the rule the controller applies to what it receives
+      (``[protocol]`` of a scenario): when ``e2e_burst`` frames with this
+      drive's DRVx_CMD ID failed their E2E check (DLC, CRC, stale counter,
+      counter jump: the caller checks, :meth:`DriveFirmware.rejected` is told)
+      within ``e2e_window_s`` of plant time, both ends included, the drive
+      latches ``PROTOCOL``, in IDLE, ARMED or FAULT. Fewer rejections in any
+      window are only counted (by the caller). A burst is used up by its trip;
+      while PROTOCOL is latched, rejections trip nothing but still count
+      towards the next burst, so a drive cleared during an ongoing flood
+      faults again at its next rejection. Rejections while booting are
+      ignored, as commands are. Valid frames in between do not reset the
+      count: a good stream interleaved with stale or forged frames is a
+      protocol failure, not a working link.
     * ``FAULT`` latches: TORQUE commands are ignored (they still feed the
       command watchdog's notion of "valid command seen"); only a valid DISABLE
       command clears the bits and returns to ``IDLE``, from where TORQUE arms
@@ -42,16 +56,18 @@ Time
 
 Limits: one set point (torque mode only, no velocity or position loops); no
 model of temperature or speed protection (OVERTEMP / OVERSPEED exist only as
-injectable bits); the PROTOCOL bit is never raised by the firmware itself: a
-frame failing its E2E check is dropped and counted by the emulator, and the
-command watchdog is what notices a controller that only sends bad frames.
+injectable bits). Frames with the heartbeat or ESTOP ID that fail E2E are
+addressed to no drive in particular and count towards no drive's burst (a
+controller whose heartbeats are all bad is caught by the heartbeat watchdog).
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
+from dadhil.config import ProtocolConfig
 from dadhil.protocol.codec import DriveFault, DriveMode, DriveState, fault_names
 
 __all__ = ["TIME_TOLERANCE_S", "DriveFirmware", "DriveTiming", "Transition"]
@@ -60,15 +76,22 @@ TIME_TOLERANCE_S = 1e-9
 """Slack on timer comparisons: plant time is a float sum of sub-steps."""
 
 _NOT_FAULTS = DriveFault.NONE | DriveFault.CLAMP
+_PROTOCOL = ProtocolConfig()
 
 
 @dataclass(frozen=True)
 class DriveTiming:
-    """The firmware's timers, in seconds of plant time (``[emulator]`` of a scenario)."""
+    """The firmware's timers, in seconds of plant time (``[emulator]`` of a scenario).
+
+    ``e2e_burst`` rejected commands within ``e2e_window_s`` raise PROTOCOL
+    (``[protocol]`` of a scenario; its defaults are :class:`ProtocolConfig`'s).
+    """
 
     boot_delay_s: float = 0.2
     command_watchdog_s: float = 0.05
     heartbeat_watchdog_s: float = 0.35
+    e2e_burst: int = _PROTOCOL.e2e_burst
+    e2e_window_s: float = _PROTOCOL.e2e_window_s
 
 
 @dataclass(frozen=True)
@@ -76,8 +99,9 @@ class Transition:
     """One state change of one drive, for the log and the summary.
 
     ``cause`` is one of ``boot``, ``enable``, ``disable``, ``watchdog``,
-    ``heartbeat``, ``estop``, ``injected``; ``detail`` is a short human text
-    (e.g. how long the command watchdog waited). ``since_s`` is, for the two
+    ``heartbeat``, ``estop``, ``protocol`` (the E2E burst), ``injected``;
+    ``detail`` is a short human text (e.g. how long the command watchdog
+    waited). ``since_s`` is, for the two
     watchdogs, the plant time between the last valid frame (or the arming)
     and the trip.
     """
@@ -122,6 +146,9 @@ class DriveFirmware:
         self._last_command = -math.inf
         self._last_heartbeat = -math.inf
         self._armed_at = -math.inf
+        # Plant times of the latest rejected commands: a burst is the last
+        # ``e2e_burst`` of them spanning at most ``e2e_window_s``.
+        self._rejects: deque[float] = deque(maxlen=max(1, timing.e2e_burst))
 
     # ------------------------------------------------------------ outputs
 
@@ -223,6 +250,35 @@ class DriveFirmware:
         """A valid ESTOP frame arrived: disarm at once, latch the ESTOP bit."""
         out = self.tick(t)
         out.append(self._fault(t, DriveFault.ESTOP, "estop", detail))
+        return out
+
+    def rejected(self, t: float, reason: str = "") -> list[Transition]:
+        """A frame with this drive's DRVx_CMD ID failed its E2E check at plant time ``t``.
+
+        ``reason`` names the check (``CrcError``, ``StaleCounterError``, ...)
+        for the transition's detail. Latches PROTOCOL on the burst that
+        completes here (see the module docstring).
+        """
+        out = self.tick(t)
+        if self.state is DriveState.BOOT:
+            return out
+        rejects = self._rejects
+        rejects.append(t)
+        window = self.timing.e2e_window_s
+        span = t - rejects[0]
+        if (
+            len(rejects) < self.timing.e2e_burst
+            or span > window + TIME_TOLERANCE_S
+            or DriveFault.PROTOCOL in self.faults
+        ):
+            return out
+        rejects.clear()
+        last = f"; last: {reason}" if reason else ""
+        detail = (
+            f"{self.timing.e2e_burst} rejected commands in {span * 1e3:.1f} ms "
+            f"(burst rule: {self.timing.e2e_burst} within {window * 1e3:.0f} ms{last})"
+        )
+        out.append(self._fault(t, DriveFault.PROTOCOL, "protocol", detail))
         return out
 
     def inject(self, t: float, fault: DriveFault, detail: str = "") -> list[Transition]:

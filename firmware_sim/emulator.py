@@ -11,9 +11,11 @@ What it is for
 Structure (functional core, imperative shell)
     :class:`Rig` is the core: plant state, the two drive state machines
     (:mod:`firmware_sim.drive`), the encoder node, the fault plan
-    (:mod:`firmware_sim.faults`) and the E2E receiver, stepped in plant time
-    with no clock and no bus: it takes frames (``receive``) and gives frames
-    (``boundary``, ``advance_to``, ``step_period``). :class:`Emulator` is the
+    (:mod:`firmware_sim.faults`) and the E2E receiver (a DRVx_CMD frame it
+    rejects is also reported to its drive, whose E2E burst rule raises
+    PROTOCOL), stepped in plant time with no clock and no bus: it takes
+    frames (``receive``) and gives frames (``boundary``, ``advance_to``,
+    ``step_period``). :class:`Emulator` is the
     shell: it owns the bus and the clock and runs one of two timing modes.
     What a run reports is typed in :mod:`firmware_sim.summary` (the rig's
     :class:`~firmware_sim.summary.RigCounts` inside the shell's
@@ -72,21 +74,23 @@ Realtime mode
     is reported.
 
 Lockstep mode (exact, for tests and offline-equal runs)
-    The controller is the clock. Nothing is sent before the first frame from
-    the bus arrives (the controller's first heartbeat, say): a frame sent
-    before the controller listens would be lost and both sides would wait
-    for ever; frames read then are handled at t = 0. The emulator sends the frames due at plant
-    time ``t_k = k * period`` (ENC_POS(k), status frames at their cycle, delayed
-    frames that are due) and then blocks on the bus until it has received one
-    frame with the DRV1_CMD ID and one with the DRV2_CMD ID (a *pair*). Every
+    The controller is the clock. Nothing is sent before the first frame with
+    an ID the emulator receives arrives (the controller's first heartbeat,
+    say; foreign IDs on a shared bus do not count): a frame sent before the
+    controller listens would be lost and both sides would wait for ever;
+    frames read then are handled at t = 0. The emulator sends the frames due
+    at plant time ``t_k = k * period`` (ENC_POS(k), status frames at their
+    cycle, delayed frames that are due) and then blocks on the bus until it
+    has received one frame with the DRV1_CMD ID and one with the DRV2_CMD ID (a *pair*). Every
     frame read meanwhile is handled at plant time ``t_k``, in arrival order;
     reading stops at the frame that completes the pair, so later frames
     belong to the next period. A pair frame counts as the period's tick
     whether or not it passes its E2E check (or is dropped by an injected
     fault): validity is for the drive to judge, and a controller that sends
-    corrupt frames must see its drives' watchdogs expire in plant time. When
-    the pair is complete the plant advances one period with
-    :class:`~firmware_sim.plant.PeriodStepper` (the offline simulation's
+    corrupt frames must see its drives fault in plant time (PROTOCOL at the
+    ``[protocol]`` E2E burst; the command watchdog if the burst rule is set
+    out of reach). When the pair is complete the plant advances one period
+    with :class:`~firmware_sim.plant.PeriodStepper` (the offline simulation's
     timing, with ``loop.command_delay_s``), ``k`` grows by one, and the cycle
     repeats. Drive timers are evaluated at period boundaries (exact when a
     timer is a whole number of periods, as the defaults are); a drive that
@@ -257,13 +261,21 @@ class Rig:
         self.j_release: int | None = 0 if release == "start" else None
         self._release_asked = False
         self.stepper: PeriodStepper | None = None
-        timing = DriveTiming(em.boot_delay_s, em.command_watchdog_s, em.heartbeat_watchdog_s)
+        pr = scenario.protocol
+        timing = DriveTiming(
+            em.boot_delay_s,
+            em.command_watchdog_s,
+            em.heartbeat_watchdog_s,
+            e2e_burst=pr.e2e_burst,
+            e2e_window_s=pr.e2e_window_s,
+        )
         self.drives = (DriveFirmware("DRV1", timing), DriveFirmware("DRV2", timing))
         self.receiver = codec.receiver(
             messages=EMULATOR_RECEIVES, max_counter_jump=scenario.protocol.max_counter_jump
         )
         self._rx_ids = {codec.frame_id(name): name for name in EMULATOR_RECEIVES}
         self._pair_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
+        self._drive_of = {"DRV1_CMD": self.drives[0], "DRV2_CMD": self.drives[1]}
         self._tx = {name: codec.encoder(name, saturate=True) for name in EMULATOR_SENDS}
         self._tx_ids = {name: codec.frame_id(name) for name in EMULATOR_SENDS}
         self._crc_byte = {name: codec.message(name).crc_byte for name in codec.messages}
@@ -322,6 +334,10 @@ class Rig:
     @property
     def pair_complete(self) -> bool:
         return self.pair[0] and self.pair[1]
+
+    def receives(self, frame_id: int) -> bool:
+        """Is ``frame_id`` one the emulator acts on (a command, the heartbeat, ESTOP)?"""
+        return frame_id in self._rx_ids
 
     # ------------------------------------------------------------ frames in
 
@@ -387,11 +403,14 @@ class Rig:
             _, values = self.receiver.unpack(frame_id, data)
         except FrameError as exc:
             self._rejected(name, exc)
+            addressee = self._drive_of.get(name)
+            if addressee is not None:  # the drive's E2E burst rule (PROTOCOL)
+                self._record(addressee.rejected(t, type(exc).__name__))
             return
         self._last_valid[name] = t
-        if name == "DRV1_CMD" or name == "DRV2_CMD":
+        drive = self._drive_of.get(name)
+        if drive is not None:
             torque, mode = values
-            drive = self.drives[0 if name == "DRV1_CMD" else 1]
             self._record(drive.command(t, mode, torque))
         elif name == "CTRL_HEARTBEAT":
             for drive in self.drives:
@@ -853,7 +872,9 @@ class Emulator:
     def _receive_until(self, done: Callable[[], bool] | None) -> None:
         """Block on the bus handing usable frames to the rig until ``done()`` or a stop.
 
-        With ``done=None``: until one usable frame has been handled.
+        With ``done=None``: until one frame with an ID the emulator receives has
+        been handled (a foreign frame on a shared bus says nothing about the
+        controller: it is counted as ignored and the wait goes on).
         """
         source, usable, rig = self.source, self._usable, self.rig
         while not self._stop and (done is None or not done()):
@@ -863,7 +884,7 @@ class Emulator:
                 continue
             if usable(msg):
                 rig.receive(msg.arbitration_id, msg.data)
-                if done is None:
+                if done is None and rig.receives(msg.arbitration_id):
                     return
 
     def _run_lockstep(self) -> None:

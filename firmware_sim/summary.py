@@ -456,6 +456,13 @@ def format_summary(summary: EmulatorSummary) -> str:
         for name, t in rig.watchdog_trips.items()
     )
     lines.append(f"  watchdog trips: {trips}")
+    if any(rig.fault_trips.values()):
+        faults = "; ".join(
+            f"{name} " + ", ".join(f"{k} {v}" for k, v in t.items())
+            for name, t in rig.fault_trips.items()
+            if t
+        )
+        lines.append(f"  fault trips: {faults}")
     if rig.faults_injected:
         done = "; ".join(
             f"{kind} " + ", ".join(f"{k} {v}" for k, v in per.items())

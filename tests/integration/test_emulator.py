@@ -235,11 +235,21 @@ def session_policy(k: int, frame: Frame, c: Client) -> None:
         c.pair(0.1, 0.1)
 
 
+# The session's 100 bad pairs are there to starve the command watchdog: with the
+# drives' E2E burst rule at its default (5 within 100 ms) PROTOCOL would trip at the
+# fifth, so the session raises it out of reach; the burst has its own test below.
+SESSION_SCENARIO = """
+[protocol]
+e2e_burst = 1000
+"""
+
+
 @pytest.fixture(scope="module")
 def session() -> Iterator[tuple[Client, Emulator, str, str]]:
     base = tempfile.mkdtemp(prefix="dht")
     try:
-        client, emulator = run_lockstep(base, "sess", 480, session_policy)
+        path = scenario_file(base, "session", SESSION_SCENARIO)
+        client, emulator = run_lockstep(base, "sess", 480, session_policy, "--scenario", path)
         yield client, emulator, base, "sess"
     finally:
         shutil.rmtree(base, ignore_errors=True)
@@ -310,6 +320,36 @@ def test_lockstep_estop_disarms_both_drives_at_once(session):
         assert state_at(client, name, 479 - 9)["State"] == DriveState.FAULT  # TORQUE ignored
     estops = [t for t in emulator.summary["transitions"] if t["cause"] == "estop"]
     assert [t["t"] for t in estops] == pytest.approx([0.460, 0.460])
+
+
+def test_lockstep_waits_for_a_frame_it_receives_not_a_foreign_one(bus_dir):
+    """On a shared bus a foreign ID (0x555) is counted as ignored and does not start the clock."""
+    client = Client(bus_dir, "fgn")
+    emulator = start(bus_dir, "fgn", "--timing", "lockstep")
+    foreign = can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False)
+    try:
+        give_up = time.monotonic() + 30
+        assert emulator.proc.stderr is not None
+        head = []
+        while not head or "lockstep run" not in head[-1]:  # it waits for the controller now
+            head.append(emulator.proc.stderr.readline())
+            assert head[-1], "".join(head)  # exited before its run
+        for _ in range(50):
+            client.bus.send(foreign, 5.0)
+            time.sleep(0.02)
+        time.sleep(1.0)
+        assert client.of("ENC_POS") == [], "a foreign frame started the lockstep clock"
+        hello = time.time()
+        while client.enc.empty():
+            assert time.monotonic() < give_up, "no ENC_POS after the heartbeat"
+            client.send("CTRL_HEARTBEAT", INIT)
+            time.sleep(0.02)
+    finally:
+        emulator.finish()
+        client.close()
+    assert_clean_exit(emulator, bus_dir, "fgn")
+    assert client.of("ENC_POS")[0].stamp >= hello
+    assert emulator.summary["ignored_frames"] == 50  # it heard them all: or this checks nothing
 
 
 # --------------------------------------------------------------------------- determinism
@@ -603,6 +643,67 @@ def test_realtime_arming_and_watchdog_window(bus_dir):
         if seen_ok and trip_ok:
             return
     pytest.fail(f"watchdog window missed in every try (seen, trip, lag max us): {tries}")
+
+
+# --------------------------------------------------------------------------- realtime E2E burst
+
+
+def test_realtime_flood_of_stale_and_forged_drv1_commands_faults_drv1_with_protocol(bus_dir):
+    """A good stream with 2000/s replayed (stale) and forged DRV1_CMD frames interleaved."""
+    client = Client(bus_dir, "rtp")
+    emulator = start(bus_dir, "rtp", "--timing", "realtime")
+    forger = CODEC.encoder("DRV1_CMD")
+    first_bad = None
+    try:
+        deadline = time.monotonic() + 30
+        while True:  # wait for the boot
+            assert time.monotonic() < deadline, "the drives never became IDLE"
+            frames = client.of("DRV1_STATUS")
+            if frames and frames[-1].raw()["State"] == DriveState.IDLE:
+                break
+            time.sleep(0.01)
+        while not client.enc.empty():  # answer the encoder from now on, not its backlog
+            client.enc.get_nowait()
+        client.send("CTRL_HEARTBEAT", RUNNING)
+        for k in range(300):
+            client.next_enc(5)
+            good = client.send("DRV1_CMD", 0.05, TORQUE)
+            client.send("DRV2_CMD", 0.05, TORQUE)
+            if k % 100 == 0:
+                client.send("CTRL_HEARTBEAT", RUNNING)
+            if k >= 100:  # armed for 100 ms, then the flood
+                if first_bad is None:
+                    first_bad = time.time()
+                client.send_raw("DRV1_CMD", good)  # a replay: stale
+                forged = bytearray(forger.pack(0.5, TORQUE))
+                forged[CODEC.message("DRV1_CMD").crc_byte] ^= 0xA5  # forged: bad CRC
+                client.send_raw("DRV1_CMD", bytes(forged))
+        last = client.sent_at["DRV2_CMD"]
+        time.sleep(0.02)
+    finally:
+        emulator.finish()
+        client.close()
+    assert_clean_exit(emulator, bus_dir, "rtp")
+    s = emulator.summary
+    assert s["drives"]["DRV1"] == {"state": "FAULT", "faults": int(DriveFault.PROTOCOL)}
+    assert s["fault_trips"]["DRV1"] == {"PROTOCOL": 1}
+    (trip,) = (t for t in s["transitions"] if t["to"] == "FAULT" and t["drive"] == "DRV1")
+    assert trip["cause"] == "protocol"
+    # DRV2's own stream was clean: ARMED to the end of it (its watchdog may trip after).
+    assert "PROTOCOL" not in s["fault_trips"]["DRV2"]
+    drv2 = [f.raw()["State"] for f in client.of("DRV2_STATUS") if first_bad < f.stamp <= last]
+    assert len(drv2) >= 15 and set(drv2) == {DriveState.ARMED}
+    rejected = s["rejected"]["DRV1_CMD"]
+    assert rejected["stale"] >= 190 and rejected["crc"] >= 190  # two per period for 200 ms
+    # The 5th bad frame came within 3 periods of the 1st (bus clock; loose for a busy host).
+    assert first_bad is not None
+    assert 0.0 < s["realtime"]["epoch_t0"] + trip["t"] - first_bad < 0.010
+    after = [f.raw() for f in client.of("DRV1_STATUS") if first_bad + 0.02 < f.stamp <= last]
+    assert after and all(
+        f["State"] == DriveState.FAULT and f["Fault"] == DriveFault.PROTOCOL for f in after
+    )
+    assert "fault trips: DRV1 PROTOCOL 1" in emulator.stdout
+    assert "DRV1: ARMED -> FAULT (PROTOCOL) [protocol]" in emulator.stderr
 
 
 def test_bad_fault_name_is_one_line_and_exit_2(bus_dir):

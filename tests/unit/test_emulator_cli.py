@@ -40,13 +40,13 @@ def test_parser_collects_faults_and_prog_name():
     ("argv", "needle"),
     [
         (["--timing", "fast"], "invalid choice: 'fast'"),
-        (["--duration", "soon"], "invalid float value"),
+        (["--duration", "soon"], "--duration: 'soon': expected a number"),
         (["--scenario", "nope"], "unknown scenario 'nope'"),
-        (["--duration", "-1"], "--duration -1.0: expected a positive number"),
+        (["--duration", "-1"], "--duration: -1: out of range"),
         (["--fault", "drop:message=NOPE"], "'NOPE' is not in the CAN database"),
         (["--fault", "drive_fault:fault=CLAMP"], "not a DriveFault bit"),
         (["--fault", "warp:value=1"], "unknown kind 'warp'"),
-        (["--seed", "-3"], "--seed -3"),
+        (["--seed", "-3"], "--seed: -3: out of range"),
         (["--spin-us", "5000"], "--spin-us"),
         (["--preload", "2"], "--preload 2.0"),
         (["-i", "nosuchbus", "-c", "x"], "CAN bus -i nosuchbus -c x: Unknown interface"),
@@ -55,8 +55,8 @@ def test_parser_collects_faults_and_prog_name():
         (["--bus-kwargs", "=1"], "--bus-kwargs '=1': expected KEY=VALUE"),
         (["--bus-kwargs", "two words=1"], "--bus-kwargs 'two words=1': expected KEY=VALUE"),
         (["--bus-kwargs"], "--bus-kwargs: expected at least one argument"),
-        (["--cpu", "-1"], "--cpu -1: expected a CPU number >= 0"),
-        (["--rt-priority", "100"], "--rt-priority 100: expected 0 (off) to 99"),
+        (["--cpu", "-1"], "--cpu: -1: out of range, allowed [0, 4095]"),
+        (["--rt-priority", "100"], "--rt-priority: 100: out of range, allowed [0, 99]"),
         (["--summary-json", "x.json"], "unrecognized arguments: --summary-json"),
     ],
 )
@@ -102,9 +102,9 @@ def test_json_is_written_and_bus_kwargs_reach_the_bus(tmp_path, capsys):
 
 
 def test_cpu_not_permitted_is_a_warning_and_the_run_goes_on(tmp_path, caplog):
-    status, summary = run_briefly(tmp_path, "cli-cpu", "--cpu", "99999")
+    status, summary = run_briefly(tmp_path, "cli-cpu", "--cpu", "4000")  # no such CPU here
     assert status == 0 and summary.stop_reason == "duration reached"
-    assert "--cpu 99999: CPU affinity not permitted" in caplog.text
+    assert "--cpu 4000: CPU affinity not permitted" in caplog.text
 
 
 def test_unwritable_json_is_one_line_and_exit_2(tmp_path, capsys):

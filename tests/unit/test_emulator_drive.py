@@ -151,3 +151,96 @@ def test_describe_names_state_faults_and_cause():
     text = tr.describe()
     assert "DRV1: ARMED -> FAULT (TIMEOUT) [watchdog]" in text
     assert text.startswith("t=0.2500 s")
+
+
+# ---------------------------------------------------------------- E2E burst: PROTOCOL
+
+
+def fed(drive: DriveFirmware, t: float) -> None:
+    """A valid command and heartbeat at ``t``: the watchdogs stay quiet."""
+    drive.heartbeat(t)
+    drive.command(t, TORQUE, 0.1)
+
+
+def test_five_rejected_commands_within_100_ms_latch_protocol_until_disable_then_enable():
+    drive = armed(0.2)
+    out = []
+    for i in range(5):  # at 0.2 ... 0.3 s: the window's both ends count
+        t = 0.2 + 0.025 * i
+        fed(drive, t)
+        assert drive.state is DriveState.ARMED, i
+        out += drive.rejected(t, "CrcError")
+    (tr,) = out
+    assert (tr.old, tr.new, tr.cause) == (DriveState.ARMED, DriveState.FAULT, "protocol")
+    assert tr.t == pytest.approx(0.3)
+    assert drive.faults == DriveFault.PROTOCOL and drive.output == 0.0
+    assert drive.trips == {"PROTOCOL": 1}
+    assert "DRV1: ARMED -> FAULT (PROTOCOL) [protocol] 5 rejected commands in 100.0 ms" in (
+        tr.describe()
+    )
+    assert "last: CrcError" in tr.describe()
+    assert drive.command(0.31, TORQUE, 0.3) == []  # latched: TORQUE is ignored
+    assert drive.state is DriveState.FAULT and drive.output == 0.0
+    (tr,) = drive.command(0.32, DISABLE, 0.0)
+    assert (tr.new, tr.cause, drive.faults) == (DriveState.IDLE, "disable", DriveFault.NONE)
+    (tr,) = drive.command(0.33, TORQUE, 0.3)
+    assert tr.new is DriveState.ARMED and drive.output == 0.3
+
+
+@pytest.mark.parametrize(
+    "times",
+    [
+        [0.2, 0.21, 0.22, 0.23],  # four within 30 ms
+        [0.2, 0.45, 0.7, 0.95, 1.2],  # five spread over 1 s
+        [0.2, 0.225, 0.25, 0.275, 0.3001],  # five, the first 0.1 ms outside the window
+    ],
+    ids=["four-within-the-window", "five-over-one-second", "five-just-too-slow"],
+)
+def test_rejections_below_the_burst_do_not_fault(times):
+    drive = armed(0.2)
+    t = 0.2
+    for at in times:
+        while t < at:  # the good stream goes on meanwhile
+            fed(drive, t)
+            t = round(t + 0.01, 6)
+        assert drive.rejected(at, "StaleCounterError") == []
+    assert drive.state is DriveState.ARMED and drive.trips == {}
+
+
+def test_a_burst_is_used_up_by_its_trip_and_counts_in_idle_and_fault_not_in_boot():
+    drive = DriveFirmware("DRV2", TIMING)
+    for i in range(10):  # booting: commands and their rejections are ignored
+        assert drive.rejected(0.01 * i) == []
+    (tr,) = drive.tick(0.2)
+    assert tr.new is DriveState.IDLE and drive.trips == {}
+    trips = []
+    for i in range(12):  # IDLE: the fifth trips; the rest, latched, trip nothing
+        trips += drive.rejected(0.2 + 0.001 * i)
+    assert [(tr.old, tr.new, tr.cause) for tr in trips] == [
+        (DriveState.IDLE, DriveState.FAULT, "protocol")
+    ]
+    assert drive.trips == {"PROTOCOL": 1}
+    drive.command(0.22, DISABLE, 0.0)  # cleared while the flood goes on:
+    (tr,) = drive.rejected(0.221)  # the last five span 10 ms, it faults again at once
+    assert tr.new is DriveState.FAULT and drive.trips == {"PROTOCOL": 2}
+
+    timed_out = armed(0.2)
+    (tr,) = timed_out.tick(0.25)
+    assert timed_out.faults == DriveFault.TIMEOUT
+    out = []
+    for i in range(5):
+        out += timed_out.rejected(0.26 + 0.001 * i)
+    (tr,) = out  # already FAULT: the bit is added, the state stays
+    assert (tr.old, tr.new, tr.cause) == (DriveState.FAULT, DriveState.FAULT, "protocol")
+    assert timed_out.faults == DriveFault.TIMEOUT | DriveFault.PROTOCOL
+
+
+def test_the_burst_rule_comes_from_the_timing():
+    strict = DriveFirmware("DRV1", DriveTiming(boot_delay_s=0.0, e2e_burst=2, e2e_window_s=0.01))
+    strict.tick(0.0)
+    assert strict.rejected(0.0) == []
+    assert strict.rejected(0.0101) == []  # 10.1 ms apart: no burst of two
+    (tr,) = strict.rejected(0.02)
+    assert tr.cause == "protocol" and strict.faults == DriveFault.PROTOCOL
+    default = DriveTiming()
+    assert (default.e2e_burst, default.e2e_window_s) == (5, 0.1)  # [protocol]'s defaults

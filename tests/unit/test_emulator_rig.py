@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from dadhil.config import FaultConfig, Scenario, load_scenario
-from dadhil.protocol.codec import Codec, CrcError, DriveFault, DriveMode, DriveState, EncoderStatus
+from dadhil.protocol.codec import (
+    Codec,
+    CrcError,
+    DriveFault,
+    DriveMode,
+    DriveState,
+    EncoderStatus,
+)
 from dadhil.protocol.encoder import quantize
 from firmware_sim.emulator import Outgoing, Rig, load_torque
 from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
@@ -20,10 +27,18 @@ TORQUE = int(DriveMode.TORQUE)
 DISABLE = int(DriveMode.DISABLE)
 
 
-def scenario(boot: float = 0.0, faults: tuple[FaultConfig, ...] = (), **emulator) -> Scenario:
+def scenario(
+    boot: float = 0.0,
+    faults: tuple[FaultConfig, ...] = (),
+    e2e_burst: int | None = None,
+    **emulator,
+) -> Scenario:
     base = load_scenario("paper")
     em = dataclasses.replace(base.emulator, boot_delay_s=boot, **emulator)
-    return dataclasses.replace(base, emulator=em, faults=faults)
+    protocol = base.protocol
+    if e2e_burst is not None:
+        protocol = dataclasses.replace(protocol, e2e_burst=e2e_burst)
+    return dataclasses.replace(base, emulator=em, faults=faults, protocol=protocol)
 
 
 class Client:
@@ -136,7 +151,10 @@ def arm(rig: Rig, client: Client, torque: float = 0.1) -> list[Outgoing]:
 
 
 def test_watchdog_trips_exactly_50_ms_after_the_last_valid_command_in_lockstep():
-    rig = Rig(scenario(), CODEC, lockstep=True)
+    # The burst rule out of the way (1000 rejections within 100 ms cannot come at
+    # 1 kHz), so the command watchdog is what notices the stream of bad pairs;
+    # with the default rule PROTOCOL trips first (test_corrupt_pairs_fault_...).
+    rig = Rig(scenario(e2e_burst=1000), CODEC, lockstep=True)
     client = Client()
     arm(rig, client)
     for _ in range(29):
@@ -293,3 +311,180 @@ def test_encoder_velocity_estimate_and_saturation():
     assert vel is not None and abs(true) > 1.0  # the unpowered inverted pendulum falls
     assert vel == pytest.approx(true, rel=0.05)
     assert status == EncoderStatus.OK
+
+
+# ---------------------------------------------------------------- E2E burst: PROTOCOL
+
+CMD1_ID = CODEC.frame_id("DRV1_CMD")
+
+
+class Stream:
+    """A good controller against a realtime rig at explicit plant times.
+
+    Period ``k`` (plant time ``k`` ms): integrate to it, take the boundary's
+    frames, a heartbeat every 100 ms, then a valid TORQUE pair. Bad frames are
+    fed in between by the test, with :meth:`bad1`.
+    """
+
+    def __init__(self, **kw) -> None:
+        self.rig = Rig(scenario(**kw), CODEC, lockstep=False, release="start")
+        self.client = Client()
+        self.k = 0
+        self.good1 = b""
+        self.status1: list[tuple[float, tuple]] = []
+        self.period()
+        assert [d.state for d in self.rig.drives] == [DriveState.ARMED, DriveState.ARMED]
+
+    def period(self, mode: int = TORQUE) -> None:
+        rig, c = self.rig, self.client
+        rig.advance_to(self.k * rig.n_sub)
+        seen = c.read(rig.boundary())
+        if "DRV1_STATUS" in seen:
+            self.status1.append((rig.t, seen["DRV1_STATUS"]))
+        if self.k % 100 == 0:
+            rig.receive(c.heartbeat.frame_id, c.heartbeat.pack(2))
+        self.good1 = c.cmd1.pack(0.1, mode)
+        rig.receive(CMD1_ID, self.good1)
+        rig.receive(c.cmd2.frame_id, c.cmd2.pack(0.1, mode))
+        self.k += 1
+
+    def periods(self, n: int) -> None:
+        for _ in range(n):
+            self.period()
+
+    def bad1(self, data: bytes) -> None:
+        self.rig.receive(CMD1_ID, data)
+
+    def corrupted1(self) -> bytes:
+        """The last good DRV1_CMD with its CRC byte spoiled."""
+        data = bytearray(self.good1)
+        data[CODEC.message("DRV1_CMD").crc_byte] ^= 0x5A
+        return bytes(data)
+
+    @property
+    def states(self) -> list[DriveState]:
+        return [d.state for d in self.rig.drives]
+
+
+def test_five_corrupted_drv1_commands_within_100_ms_fault_drv1_only_with_protocol():
+    st = Stream()
+    for i in range(5):  # one corrupted frame every 20 ms: five within 80 ms
+        st.periods(20)
+        assert st.states == [DriveState.ARMED, DriveState.ARMED], i
+        st.bad1(st.corrupted1())
+    t_trip = st.rig.t
+    assert st.states == [DriveState.FAULT, DriveState.ARMED]
+    assert st.rig.drives[0].faults == DriveFault.PROTOCOL and st.rig.drives[0].output == 0.0
+    (tr,) = (tr for tr in st.rig.transitions if tr.new is DriveState.FAULT)
+    assert (tr.drive, tr.cause, tr.t) == ("DRV1", "protocol", t_trip)
+    assert tr.faults == DriveFault.PROTOCOL
+    assert t_trip == pytest.approx(0.100)  # the 5th at 100 ms, 80 ms after the 1st
+    assert any("[protocol] 5 rejected commands in 80.0 ms" in text for _, text in st.rig.log_lines)
+    st.periods(30)  # the good TORQUE stream goes on: latched, never re-armed by it
+    assert st.states == [DriveState.FAULT, DriveState.ARMED]
+    after = [v for t, v in st.status1 if t > t_trip]
+    assert after and all(v[0] == DriveState.FAULT and v[1] == DriveFault.PROTOCOL for v in after)
+    summary = st.rig.summary()
+    assert summary.rejected["DRV1_CMD"] == Rejections(crc=5)
+    assert summary.rejected["DRV2_CMD"].total == 0
+    assert summary.fault_trips == {"DRV1": {"PROTOCOL": 1}, "DRV2": {}}
+    assert summary.watchdog_trips["DRV1"] == WatchdogTrips(0, 0)
+    assert summary.drives["DRV1"].fault_names == "PROTOCOL"
+    assert summary.drives["DRV2"].state is DriveState.ARMED
+    assert RigCounts.from_dict(json.loads(json.dumps(summary.to_dict()))) == summary
+    st.period(DISABLE)  # disable, then enable
+    assert st.states == [DriveState.IDLE, DriveState.IDLE]
+    st.period()
+    assert st.states == [DriveState.ARMED, DriveState.ARMED]
+
+
+def test_four_corrupted_commands_within_100_ms_are_only_counted():
+    st = Stream()
+    for _ in range(4):
+        st.periods(20)
+        st.bad1(st.corrupted1())
+    st.periods(200)
+    assert st.states == [DriveState.ARMED, DriveState.ARMED]
+    summary = st.rig.summary()
+    assert summary.rejected["DRV1_CMD"] == Rejections(crc=4)
+    assert summary.fault_trips == {"DRV1": {}, "DRV2": {}}
+
+
+def test_five_corrupted_commands_spread_over_one_second_are_only_counted():
+    st = Stream()
+    for _ in range(5):  # at 0, 250, 500, 750, 1000 ms
+        st.bad1(st.corrupted1())
+        st.periods(250)
+    assert st.rig.t == pytest.approx(1.25)
+    assert st.states == [DriveState.ARMED, DriveState.ARMED]
+    summary = st.rig.summary()
+    assert summary.rejected["DRV1_CMD"] == Rejections(crc=5)  # or this checks nothing
+    assert summary.fault_trips == {"DRV1": {}, "DRV2": {}}
+
+
+def test_stale_replays_interleaved_at_2000_per_s_fault_the_drive():
+    st = Stream()
+    st.periods(10)
+    first = None
+    while st.states[0] is DriveState.ARMED and st.k < 100:
+        st.period()
+        first = st.rig.t if first is None else first
+        st.bad1(st.good1)  # two replays of each good frame: stale, 2000 per second
+        st.bad1(st.good1)
+    assert st.states == [DriveState.FAULT, DriveState.ARMED]
+    (tr,) = (tr for tr in st.rig.transitions if tr.new is DriveState.FAULT)
+    assert first is not None and tr.t - first == pytest.approx(0.002)  # 5th replay, 3rd period
+    assert st.rig.drives[0].faults == DriveFault.PROTOCOL
+    assert st.rig.summary().rejected["DRV1_CMD"] == Rejections(stale=6)
+    assert st.rig.summary().received["DRV1_CMD"] == 11 + 3
+
+
+def test_every_rejection_reason_counts_for_its_own_drive_only():
+    st = Stream()
+    c = st.client
+    st.bad1(st.good1[:7])  # DLC
+    st.period()
+    st.bad1(st.corrupted1())  # CRC
+    st.period()
+    st.bad1(st.good1)  # stale
+    for _ in range(5):  # not addressed to a drive: count towards no burst
+        bad = bytearray(c.heartbeat.pack(2))
+        bad[CODEC.message("CTRL_HEARTBEAT").crc_byte] ^= 0x01
+        st.rig.receive(c.heartbeat.frame_id, bytes(bad))
+    for _ in range(4):  # DRV2's: below its burst, and not DRV1's
+        st.rig.receive(c.cmd2.frame_id, b"")
+    st.period()
+    st.bad1(b"")  # DLC 0
+    assert st.states == [DriveState.ARMED, DriveState.ARMED]
+    forger = CODEC.encoder("DRV1_CMD")
+    forger.reset((c.cmd1.counter + 4) & 15)  # 5 ahead of the last accepted: a jump
+    st.bad1(forger.pack(0.4, TORQUE))
+    assert st.states == [DriveState.FAULT, DriveState.ARMED]
+    summary = st.rig.summary()
+    assert summary.rejected["DRV1_CMD"] == Rejections(dlc=2, crc=1, stale=1, counter_jump=1)
+    assert summary.rejected["DRV2_CMD"] == Rejections(dlc=4)
+    assert summary.rejected["CTRL_HEARTBEAT"] == Rejections(crc=5)
+    assert summary.fault_trips == {"DRV1": {"PROTOCOL": 1}, "DRV2": {}}
+
+
+def test_corrupt_pairs_fault_both_drives_with_protocol_at_the_fifth_period_in_lockstep():
+    rig = Rig(scenario(), CODEC, lockstep=True)
+    client = Client()
+    arm(rig, client)
+    for _ in range(10):
+        client.pair(rig, 0.1, 0.1)
+        rig.step_period()
+    t_first = rig.t
+    for _ in range(80):
+        for name, enc in (("DRV1_CMD", client.cmd1), ("DRV2_CMD", client.cmd2)):
+            bad = bytearray(enc.pack(0.3, TORQUE))
+            bad[CODEC.message(name).crc_byte] ^= 0x5A
+            rig.receive(enc.frame_id, bytes(bad))
+        rig.step_period()
+    faults = [tr for tr in rig.transitions if tr.new is DriveState.FAULT]
+    assert [(tr.drive, tr.cause) for tr in faults] == [("DRV1", "protocol"), ("DRV2", "protocol")]
+    assert [tr.t for tr in faults] == pytest.approx([t_first + 0.004] * 2)
+    summary = rig.summary()
+    assert summary.fault_trips == {"DRV1": {"PROTOCOL": 1}, "DRV2": {"PROTOCOL": 1}}
+    assert summary.watchdog_trips["DRV1"] == WatchdogTrips(0, 0)  # FAULT before 50 ms
+    assert summary.rejected["DRV1_CMD"].crc == 80

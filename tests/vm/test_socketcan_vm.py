@@ -7,9 +7,17 @@ emulator and the controller, both ``-i socketcan -c vcan0 --timing lockstep``
 (immune to the emulated CPU's slowness), with ``candump -L vcan0`` logging the
 bus. The assertions run on the host, on the files the guest wrote.
 
+Foreign traffic shares the bus with the lockstep run: ``cangen`` floods an ID
+outside the DBC (:data:`FLOOD_ID`) from the moment the controller's kernel
+filters are in until its run is over, and ``cansend`` puts one DRV1_CMD with a wrong CRC
+(:data:`INJECTED`) on the bus after the release. The controller's socket has
+kernel filters for its four IDs, so it never sees either; the emulator has none
+and counts the flood as ignored frames and the bad command as one CRC
+rejection of DRV1_CMD, one below any burst, so no drive faults.
+
 Needs qemu-system-x86_64, a /boot/vmlinuz-* with its modules (Debian:
 qemu-system-x86 linux-image-amd64 busybox-static can-utils); skipped otherwise.
-About 100 s on a 2-core machine (TCG, no KVM).
+About 3 to 4 min on a 2-core machine (TCG, no KVM), more when the host is busy.
 """
 
 from __future__ import annotations
@@ -24,14 +32,37 @@ from typing import Any
 
 import pytest
 
-from dadhil.protocol.codec import Codec, EncoderPosition, EncoderStatus
-from firmware_sim.summary import EmulatorSummary
+from dadhil.protocol.codec import Codec, CrcError, DriveMode, EncoderPosition, EncoderStatus
+from firmware_sim.summary import EmulatorSummary, Rejections
 
 pytestmark = pytest.mark.vm
 
 REPO = Path(__file__).resolve().parents[2]
 DURATION_S = 0.5
 RATE_HZ = 1000.0  # the paper scenario's loop rate
+CODEC = Codec.load()
+FLOOD_ID = 0x555  # in no DBC message
+# cangen -g: at most 250 frames/s (about 220 measured in the guest). With -g 1 (400 to 600
+# frames/s in the guest) the emulated CPUs slowed the lockstep run so much that the
+# controller's wall-clock arming timeout (10 s) tripped in one run of two.
+FLOOD_GAP_MS = 4.0
+CONTROLLER_IDS = {CODEC.frame_id(n) for n in ("ESTOP", "ENC_POS", "DRV1_STATUS", "DRV2_STATUS")}
+
+
+def _corrupted_drv1_cmd() -> tuple[int, bytes]:
+    data = bytearray(CODEC.encoder("DRV1_CMD").pack(0.3, DriveMode.TORQUE))
+    data[CODEC.message("DRV1_CMD").crc_byte] ^= 0xFF
+    return CODEC.frame_id("DRV1_CMD"), bytes(data)
+
+
+INJECTED = _corrupted_drv1_cmd()
+"""The frame cansend injects during the run: a DRV1_CMD asking 0.3 N m, CRC spoiled."""
+
+
+def _foreign() -> list[str]:
+    """socketcan-check.sh's INJECT (cansend's ID#HEX), FLOOD_ID and FLOOD_GAP_MS."""
+    ident, data = INJECTED
+    return [f"{ident:03X}#{data.hex().upper()}", f"{FLOOD_ID:03X}", str(FLOOD_GAP_MS)]
 
 
 def _load_vm() -> ModuleType:
@@ -71,6 +102,17 @@ class Run:
                 out.append((int(ident, 16), bytes.fromhex(data)))
         return out
 
+    def node_frames(self) -> list[tuple[int, bytes]]:
+        """What the emulator and the controller sent: after the two peer-check frames,
+        without the flood (:data:`FLOOD_ID`) and the injected frame (:data:`INJECTED`)."""
+        return [f for f in self.frames()[2:] if f[0] != FLOOD_ID and f != INJECTED]
+
+    def run_span(self) -> tuple[int, int]:
+        """Indices in :meth:`frames` of the first and the last ENC_POS (the lockstep run)."""
+        enc = [k for k, (ident, _) in enumerate(self.frames()) if ident == 0x181][1:]
+        assert enc, "candump saw no ENC_POS from the emulator"
+        return enc[0], enc[-1]
+
     def diagnostics(self) -> str:
         parts = [f"run directory {self.dir}", f"exit {self.result.returncode}"]
         for name in ("setup.log", "times", "peer.out", "run.err", "stderr"):
@@ -95,7 +137,7 @@ def vm_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
         pytest.skip("can-utils not installed (apt-get install can-utils)")
     out = tmp_path_factory.mktemp("vm")
     result = vm.run_in_vm(
-        ["sh", "tools/vm/socketcan-check.sh", sys.executable, str(DURATION_S)],
+        ["sh", "tools/vm/socketcan-check.sh", sys.executable, str(DURATION_S), *_foreign()],
         timeout=900.0,
         out_dir=out,
         cwd=REPO,
@@ -154,15 +196,73 @@ def test_emulator_on_vcan0_saw_every_command(vm_run: Run) -> None:
     emu = EmulatorSummary.from_dict(vm_run.json("emulator.json"))
     assert vm_run.rc("emulator") == 0, vm_run.diagnostics()
     assert emu.timing == "lockstep" and emu.stop_reason == "SIGTERM"
-    assert emu.rig.rejected_by_reason.total == 0 and not emu.send_errors
+    # The one injected frame is the only rejection (test_injected_corrupt_drv1_cmd_...).
+    assert emu.rig.rejected_by_reason == Rejections(crc=1) and not emu.send_errors
     log = vm_run.text("emulator.log")
-    assert "rejected: dlc 0, crc 0, stale 0, counter_jump 0" in log, log[-2000:]
+    assert "rejected: dlc 0, crc 1, stale 0, counter_jump 0" in log, log[-2000:]
     assert "TIMEOUT 0, HEARTBEAT 0; DRV2 TIMEOUT 0, HEARTBEAT 0" in log, log[-2000:]
 
 
+def test_injected_corrupt_drv1_cmd_is_rejected_counted_and_not_a_fault(vm_run: Run) -> None:
+    ident, data = INJECTED
+    with pytest.raises(CrcError):  # what the host asked cansend to put on the bus
+        CODEC.receiver(messages=["DRV1_CMD"]).unpack(ident, data)
+    assert vm_run.rc("inject") == 0, vm_run.diagnostics()
+    frames = vm_run.frames()
+    at = [k for k, f in enumerate(frames) if f == INJECTED]
+    assert len(at) == 1, "candump did not see the injected frame once"
+    first, last = vm_run.run_span()
+    assert first < at[0] < last, "the frame was not injected during the lockstep run"
+    emu = EmulatorSummary.from_dict(vm_run.json("emulator.json"))
+    assert emu.rig.rejected["DRV1_CMD"] == Rejections(crc=1)
+    # One rejection is below the E2E burst (5 within 100 ms): counted, no fault.
+    assert emu.rig.fault_trips == {"DRV1": {}, "DRV2": {}}
+    assert [tr for tr in emu.rig.transitions if tr.cause == "protocol"] == []
+    assert vm_run.json("run.json")["cause"] is None
+
+
+def test_flood_of_foreign_ids_during_the_run_reaches_the_bus_not_the_controller(
+    vm_run: Run,
+) -> None:
+    frames = vm_run.frames()
+    first, last = vm_run.run_span()
+    flood = [k for k, (ident, _) in enumerate(frames) if ident == FLOOD_ID]
+    during = [k for k in flood if first < k < last]
+    # candump saw it, interleaved with the run (the run takes seconds in the guest),
+    # and going on after the run's last frame.
+    assert len(during) >= 200, (len(flood), len(during))
+    assert flood[-1] > last, "the flood stopped before the run was over"
+    # The controller: kernel filters for exactly its IDs (the kernel's own lists, read
+    # during the run), no fallback to software filtering, nothing rejected, no fault.
+    filters = _kernel_filters(vm_run.text("rcvlist.txt"))
+    assert set(filters) == CONTROLLER_IDS, vm_run.text("rcvlist.txt")
+    assert all(mask & 0x7FF == 0x7FF for mask in filters.values()), filters
+    assert "software filtering" not in vm_run.text("run.err")
+    summary = vm_run.json("run.json")
+    assert summary["cause"] is None and not any(summary["rejected"].values())
+    # The emulator has no filters: it read the flood and ignored it, frame for frame.
+    emu = EmulatorSummary.from_dict(vm_run.json("emulator.json"))
+    assert emu.rig.ignored_frames == len(flood)
+
+
+def _kernel_filters(text: str) -> dict[int, int]:
+    """``{can_id: can_mask}`` of vcan0 in /proc/net/can/rcvlist_fil and rcvlist_sff."""
+    found = {}
+    for line in text.splitlines():
+        parts = line.split()
+        if len(parts) >= 3 and parts[0] == "vcan0":
+            found[int(parts[1], 16)] = int(parts[2], 16)
+    return found
+
+
 def test_candump_logged_the_whole_exchange_with_valid_e2e(vm_run: Run) -> None:
-    """candump, an independent tool, saw our processes' frames; each passes E2E in order."""
-    frames = vm_run.frames()[2:]  # after the two peer-check frames
+    """candump, an independent tool, saw our processes' frames; each passes E2E in order.
+
+    Only the frames the nodes sent: the flood and the injected frame are left out
+    by ID and content (:meth:`Run.node_frames`; they have tests of their own).
+    """
+    assert "DROPCOUNT" not in vm_run.text("candump.log"), "candump itself dropped frames"
+    frames = vm_run.node_frames()
     ids = [i for i, _ in frames]
     for ident in (0x181, 0x101, 0x102, 0x201, 0x202, 0x701):
         assert ident in ids, f"candump saw no {ident:03X} frame"
@@ -170,8 +270,7 @@ def test_candump_logged_the_whole_exchange_with_valid_e2e(vm_run: Run) -> None:
     assert ids.count(0x181) > n_run
     assert ids.count(0x101) >= ids.count(0x181) - 1
     assert ids.count(0x102) >= ids.count(0x181) - 1
-    codec = Codec.load()
-    rx = codec.receiver(None, max_counter_jump=1)  # every message, no frame may be lost
+    rx = CODEC.receiver(None, max_counter_jump=1)  # every message, no frame may be lost
     for k, (ident, data) in enumerate(frames):
         rx.decode(ident, data)  # raises on a bad DLC, CRC, or a counter not +1
         assert len(data) == 8, (k, ident, data)

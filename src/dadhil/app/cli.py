@@ -263,7 +263,11 @@ def _run_scenario(args: argparse.Namespace) -> Scenario:
 
 
 def _controller_bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    kwargs = bus_kwargs(args.bus_kwargs)
+    from dadhil.node.supervisor import can_filters
+    from dadhil.protocol.codec import Codec
+
+    kwargs: dict[str, Any] = {"can_filters": can_filters(Codec.load())}
+    kwargs.update(bus_kwargs(args.bus_kwargs))
     if args.spin_us is not None:
         kwargs["busy_poll_us"] = args.spin_us
     return kwargs

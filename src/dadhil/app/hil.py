@@ -35,6 +35,8 @@ from dadhil.bus.shell import die_with_parent, open_bus
 from dadhil.config import Scenario, dump_scenario
 from dadhil.errors import DadhilError
 from dadhil.node.loop import CycleLog, LoopOptions, LoopSummary, run_controller
+from dadhil.node.supervisor import can_filters
+from dadhil.protocol.codec import Codec
 from firmware_sim.summary import EmulatorSummary
 
 HIL_ENCODER_TIMEOUT_MS = 25.0
@@ -268,7 +270,7 @@ def run_hil(opts: HilOptions) -> HilResult:
         scenario_file = work / "scenario.toml"
         scenario_file.write_text(dump_scenario(scenario))
         env = dict(os.environ)
-        bus_kwargs = dict(opts.bus_kwargs)
+        bus_kwargs = {"can_filters": can_filters(Codec.load()), **opts.bus_kwargs}
         if opts.interface is None:
             interface, channel = "unixcan", "hil"
             # A Unix socket path has at most 107 bytes: keep the bus directory short.

@@ -53,6 +53,7 @@ from dadhil.protocol.encoder import counts_to_rad
 log = logging.getLogger("dadhil.node")
 
 SAFE_SEND_TIMEOUT_S = 0.01
+LOCKSTEP_WALL_TIMEOUT_S = 120.0  # start and arm timeouts of a lockstep run (wall clock)
 BUS_TIME_TOLERANCE_S = 2.0  # a frame's bus timestamp this far from our wall clock is not used
 
 
@@ -76,10 +77,16 @@ class LoopOptions:
         start_timeout_s: float = 10.0,
     ) -> LoopOptions:
         """Options of a command-line run: the scenario's duration unless one is given."""
+        lockstep = scenario.emulator.timing == "lockstep"
         return cls(
             SupervisorOptions(
                 duration_s=scenario.duration_s if duration_s is None else duration_s,
-                start_timeout_s=start_timeout_s,
+                # Lockstep runs as fast as the host allows: a slow one (a VM under
+                # emulation) needs far more wall time to boot and arm the drives.
+                start_timeout_s=max(start_timeout_s, LOCKSTEP_WALL_TIMEOUT_S)
+                if lockstep
+                else start_timeout_s,
+                arm_timeout_s=LOCKSTEP_WALL_TIMEOUT_S if lockstep else 10.0,
                 encoder_timeout_periods=encoder_timeout_periods(
                     encoder_timeout_ms, scenario.period_s, scenario.emulator.timing
                 ),
@@ -223,7 +230,8 @@ class ControlLoop:
     def run(self) -> LoopSummary:
         """Run to the end of the scenario or to SAFE; nothing recorded is lost."""
         clock = time.perf_counter
-        # Only our IDs reach recv: in the kernel on SocketCAN, in python-can elsewhere.
+        # Only our IDs reach recv: in the kernel on SocketCAN, in python-can elsewhere
+        # (the shells also pass them at open, before anything can queue up).
         self.bus.set_filters(
             [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.supervisor.ids]
         )

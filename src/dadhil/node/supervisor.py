@@ -191,6 +191,20 @@ class Output(NamedTuple):
 
 NOTHING = Output()
 
+READS = ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS", "ESTOP")
+"""The messages the controller node reads; every other frame is not its business."""
+
+
+def can_filters(codec: Codec) -> list[dict[str, int | bool]]:
+    """python-can ``can_filters`` passing exactly :data:`READS` (in the kernel on SocketCAN).
+
+    Give them when the bus is opened: a busy bus would otherwise fill the
+    node's receive queue before its first cycle.
+    """
+    return [
+        {"can_id": codec.frame_id(name), "can_mask": 0x7FF, "extended": False} for name in READS
+    ]
+
 
 class _Pending:
     """Frames and phase changes gathered while one event is handled."""
