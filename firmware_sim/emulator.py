@@ -260,6 +260,9 @@ class Rig:
         self.release_mode = release
         self.j_release: int | None = 0 if release == "start" else None
         self._release_asked = False
+        # Gap crossings when the controller's run ended (its heartbeat left RUNNING):
+        # what the drives do once disabled is not the controller's tracking.
+        self._crossings_at_end: tuple[int, int] | None = None
         self.stepper: PeriodStepper | None = None
         pr = scenario.protocol
         timing = DriveTiming(
@@ -417,6 +420,8 @@ class Rig:
                 self._record(drive.heartbeat(t))
             if values[0] == ControllerState.RUNNING:
                 self._release_asked = True
+            elif self.released and self._release_asked and self._crossings_at_end is None:
+                self._crossings_at_end = (int(self.x[S.CROSS1]), int(self.x[S.CROSS2]))
         else:  # ESTOP
             source, reason = values
             detail = f"from {_enum_name(Node, source)}, reason {_enum_name(EstopReason, reason)}"
@@ -646,8 +651,10 @@ class Rig:
                 for tr in self.transitions
             ),
             backlash_half_gap_rad=float(self.p[P.ALPHA]),
-            # Truth-plant counts a controller cannot see: times each mesh entered its gap.
-            gap_crossings_per_mesh=(int(self.x[S.CROSS1]), int(self.x[S.CROSS2])),
+            # Truth-plant counts a controller cannot see: times each mesh entered its gap,
+            # over the controller's run (until its heartbeat left RUNNING), else so far.
+            gap_crossings_per_mesh=self._crossings_at_end
+            or (int(self.x[S.CROSS1]), int(self.x[S.CROSS2])),
         )
 
 
@@ -986,9 +993,18 @@ class Emulator:
                 self.skipped_periods += behind
                 k += behind
                 self._send(rig.advance_to(k * n_sub))
-                if now - last_skip_log > 1.0:
+                if last_skip_log == -math.inf:
                     last_skip_log = now
                     log.warning(
+                        "t=%.4f s %.2f ms late: the host did not run us in time; skipped "
+                        "%d period(s) (later ones are counted in the summary)",
+                        rig.t,
+                        lag * 1e3,
+                        behind,
+                    )
+                elif now - last_skip_log > 1.0:
+                    last_skip_log = now
+                    log.debug(
                         "t=%.4f s %.2f ms late: skipped %d period(s) (%d so far)",
                         rig.t,
                         lag * 1e3,

@@ -244,6 +244,8 @@ def test_hil_leaves_no_process_or_socket(tmp_path):
                 "latency_p50_us", "latency_p99_us", "missed_cycles", "cycles"):  # fmt: skip
         assert key in data
     assert data["cycles"] == 1000 or (p.returncode == 1 and data["cause"])
+    if p.returncode == 0:  # over the controller's run: the preloaded dual drive holds its meshes
+        assert data["gap_crossings"] == 0, data["emulator"]["gap_crossings_per_mesh"]
     assert list((tmp_path / "tmp").iterdir()) == []
     assert _leftovers(str(tmp_path)) == []
 
