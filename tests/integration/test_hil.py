@@ -121,7 +121,7 @@ def _kill_emulator_once(
         # A host stall may stop it before RUNNING: kill anyway, the loop below retries.
         with contextlib.suppress(AssertionError):
             _wait_running(listener, codec)
-        _drain(listener, 0.05)
+        _drain(listener, 0.05)  # read what queued up before leaving the bus
         listener.shutdown()
         if flood:
             flooder = subprocess.Popen([PY, "-c", FLOOD, channel, "10"], env=env)

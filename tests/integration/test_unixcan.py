@@ -5,10 +5,12 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import fcntl
+import gc
 import json
 import os
 import pty
 import re
+import resource
 import select
 import signal
 import struct
@@ -62,6 +64,22 @@ def wait_until(condition: Callable[[], bool], timeout: float = 10.0) -> None:
         if time.monotonic() > deadline:
             raise AssertionError("condition not met in time")
         time.sleep(0.01)
+
+
+@contextlib.contextmanager
+def fail_if_blocked(seconds: float) -> Iterator[None]:
+    """Turn a send that blocks (the bug) into a test failure instead of a hang."""
+
+    def blocked(signum: int, frame: object) -> None:
+        raise AssertionError(f"send blocked: the sends did not finish within {seconds} s")
+
+    previous = signal.signal(signal.SIGALRM, blocked)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def std(arbitration_id: int, data: bytes = b"") -> can.Message:
@@ -254,8 +272,64 @@ def test_socket_path_too_long_is_a_clear_error(tmp_path: Path) -> None:
         UnixCanBus("ch", base_dir=deep)
 
 
-def test_full_receiver_queue_blocks_then_raises(base: Path) -> None:
-    with open_bus(base) as tx, open_bus(base) as rx:  # rx never reads
+def queue_capacity() -> int:
+    """Datagrams a Unix socket's receive queue takes: the kernel refuses the next
+    one only when the queue already holds *more* than ``max_dgram_qlen``."""
+    return int(Path("/proc/sys/net/unix/max_dgram_qlen").read_text()) + 1
+
+
+def test_full_receiver_queue_drops_for_that_peer_only(base: Path) -> None:
+    with open_bus(base) as tx, open_bus(base) as stuck, open_bus(base) as reader:
+        total = 3 * queue_capacity()
+        got = []
+        with fail_if_blocked(10.0):
+            for seq in range(total):
+                start = time.monotonic()
+                tx.send(std(0x10, seq.to_bytes(4, "little")))  # timeout None: never waits
+                assert time.monotonic() - start < 0.5
+                msg = reader.recv(timeout=1.0)
+                assert msg is not None
+                got.append(int.from_bytes(msg.data, "little"))
+        assert got == list(range(total))  # the reading peer lost nothing
+
+        stuck_name = os.path.basename(stuck.path)
+        dropped = tx.stats.dropped_by_peer
+        assert set(dropped) == {stuck_name} and tx.stats.dropped == dropped[stuck_name]
+        accepted = total - dropped[stuck_name]
+        assert 1 <= accepted <= queue_capacity()
+        kept = [stuck.recv(timeout=1.0) for _ in range(accepted)]
+        assert [int.from_bytes(m.data, "little") for m in kept if m] == list(range(accepted))
+        assert stuck.recv(timeout=0.05) is None
+        assert stuck.stats.seq_gaps == 0
+
+        tx.send(std(0x10, b"next"), timeout=1.0)  # the next frame reveals the loss
+        msg = stuck.recv(timeout=1.0)
+        assert msg is not None and bytes(msg.data) == b"next"
+        assert stuck.stats.seq_gaps == 1
+        assert stuck.stats.frames_lost == dropped[stuck_name]
+        assert reader.recv(timeout=1.0) is not None and reader.stats.seq_gaps == 0
+        assert tx.stats.frames_sent == total + 1
+
+        tx.reset_stats()
+        assert tx.stats.dropped == 0 and tx.stats.dropped_by_peer == {}
+
+
+@pytest.mark.parametrize("value", ["reliable", "Reliable", " drop "])
+def test_delivery_option_accepts_strings(base: Path, value: str) -> None:
+    # python-can hands config-file and --bus-kwargs values over as strings
+    with open_bus(base, delivery=value) as bus:
+        assert bus.delivery == value.strip().lower()
+    with open_bus(base) as bus:
+        assert bus.delivery == "drop"
+
+
+def test_unknown_delivery_mode_is_one_clear_error(base: Path) -> None:
+    with pytest.raises(can.CanInitializationError, match=r"delivery must be one of drop, reliable"):
+        UnixCanBus("ch", base_dir=base, delivery="blocking")
+
+
+def test_reliable_delivery_blocks_then_raises(base: Path) -> None:
+    with open_bus(base, delivery="reliable") as tx, open_bus(base) as rx:  # rx never reads
         accepted = 0
         with pytest.raises(can.CanOperationError, match="not delivered") as excinfo:
             for seq in range(100_000):
@@ -264,9 +338,10 @@ def test_full_receiver_queue_blocks_then_raises(base: Path) -> None:
                 accepted += 1
         blocked = time.monotonic() - start
         assert isinstance(excinfo.value, BusError)
+        assert os.path.basename(rx.path) in str(excinfo.value)
         assert 0.04 <= blocked < 1.0
-        qlen = int(Path("/proc/sys/net/unix/max_dgram_qlen").read_text())
-        assert accepted <= qlen + 1
+        assert accepted <= queue_capacity()
+        assert tx.stats.dropped_by_peer == {os.path.basename(rx.path): 1}
 
         start = time.monotonic()
         with pytest.raises(can.CanOperationError):
@@ -281,10 +356,11 @@ def test_full_receiver_queue_blocks_then_raises(base: Path) -> None:
         got = rx.recv(timeout=1.0)
         assert got is not None and bytes(got.data) == b"after"
         assert rx.stats.seq_gaps == 1  # the undelivered frames are visible to the receiver too
+        assert rx.stats.frames_lost == 2 == tx.stats.dropped
 
 
-def test_blocked_send_resumes_when_receiver_reads(base: Path) -> None:
-    with open_bus(base) as tx, open_bus(base) as rx:
+def test_reliable_send_resumes_when_receiver_reads(base: Path) -> None:
+    with open_bus(base, delivery="reliable") as tx, open_bus(base) as rx:
         total = 200
 
         result: list[int] = []
@@ -300,6 +376,190 @@ def test_blocked_send_resumes_when_receiver_reads(base: Path) -> None:
             tx.send(std(0x20, bytes([i % 256])))  # timeout None: waits for the reader
         thread.join(timeout=10)
         assert result == [i % 256 for i in range(total)]
+        assert tx.stats.dropped == 0 and rx.stats.seq_gaps == 0
+
+
+MUTE_PEER = textwrap.dedent(
+    """
+    import os, socket, sys
+    # a socket in the channel directory that nobody reads until told
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    path = os.path.join(sys.argv[1], f"{os.getpid()}-mute.sock")
+    sock.bind(path)
+    print(path, flush=True)
+    sys.stdin.readline()
+    held = 0
+    while True:
+        try:
+            sock.recv(200, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            break
+        held += 1
+    os.unlink(path)
+    print(held, flush=True)
+    """
+)
+
+_LOGGED = re.compile(rb"ID:\s+010\s.*?DL:\s+4\s+((?:[0-9a-f]{2} ){3}[0-9a-f]{2})")
+
+
+def logged_seqs(out: bytes) -> list[int]:
+    """The sequence numbers (4-byte payloads of ID 0x10) in ``can.logger`` output."""
+    return [int.from_bytes(bytes.fromhex(m.decode()), "little") for m in _LOGGED.findall(out)]
+
+
+def read_logged(stream: int, out: bytes, count: int, timeout: float = 10.0) -> bytes:
+    """``out`` and what follows on ``stream`` until ``count`` frames are logged in all."""
+    deadline = time.monotonic() + timeout
+    while len(logged_seqs(out)) < count:
+        remaining = deadline - time.monotonic()
+        if remaining <= 0:
+            raise AssertionError(f"{count} frames not logged: {out[-2000:]!r}")
+        readable, _, _ = select.select([stream], [], [], min(remaining, 0.1))
+        if readable:
+            chunk = os.read(stream, 65536)
+            if not chunk:
+                raise AssertionError(f"output ended before {count} frames: {out[-2000:]!r}")
+            out += chunk
+    return out
+
+
+@contextlib.contextmanager
+def cpu_wait_clock() -> Iterator[Callable[[], float]]:
+    """Seconds this thread has spent runnable but waiting for a CPU (the host's
+    stalls), from ``/proc/thread-self/schedstat``; always 0.0 where the kernel
+    does not keep it. Sleeping (a blocked send) is not counted."""
+    try:
+        fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+    except OSError:
+        yield lambda: 0.0
+        return
+    try:
+        yield lambda: int(os.pread(fd, 100, 0).split()[1]) * 1e-9
+    finally:
+        os.close(fd)
+
+
+def test_peers_that_stop_reading_never_slow_a_sender(base: Path) -> None:
+    """A mute socket and a SIGSTOPped can.logger lose frames; the sender never waits."""
+    channel, warmup, count = "slow", 5, 2000
+    chdir = base / channel
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    procs: list[subprocess.Popen[Any]] = []
+    try:
+        logger = subprocess.Popen(
+            [PY, "-m", "can.logger", "-i", "unixcan", "-c", channel],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            env=env,
+        )
+        procs.append(logger)
+        wait_until(lambda: chdir.is_dir() and sockets(base, channel) != [], timeout=20)
+        [logger_name] = sockets(base, channel)
+        mute = subprocess.Popen(
+            [PY, "-c", MUTE_PEER, str(chdir)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        procs.append(mute)
+        assert mute.stdout is not None and mute.stdin is not None and logger.stdout is not None
+        mute_name = os.path.basename(mute.stdout.readline().strip())
+
+        # The reading peer reads after every send, in this process, so it keeps up
+        # however loaded the host is (a reader process starved for more than a
+        # queue's worth of frames loses frames, as it should).
+        with open_bus(base, channel) as tx, open_bus(base, channel) as reader:
+            seen: list[int] = []
+
+            def read() -> None:
+                while (got := reader.recv(timeout=0)) is not None:
+                    seen.append(int.from_bytes(got.data, "little"))
+
+            wait_until(lambda: len(tx.peers) == 3)
+            frames = [std(0x10, seq.to_bytes(4, "little")) for seq in range(warmup + count + 1)]
+            for msg in frames[:warmup]:
+                tx.send(msg)
+                read()
+                time.sleep(0.001)
+            out = read_logged(logger.stdout.fileno(), b"", warmup)
+            logger.send_signal(signal.SIGSTOP)  # Ctrl-Z
+            stat_file = Path(f"/proc/{logger.pid}/stat")
+            wait_until(lambda: stat_file.read_text().rsplit(")", 1)[1].split()[0] == "T")
+
+            durations, stalls, sleeps = [], [], 0
+            assert threading.active_count() == 1, "a send could wait for another thread's GIL"
+            gc.disable()  # the collector would be this process's pause, not the bus's
+            try:
+                with fail_if_blocked(30.0), cpu_wait_clock() as cpu_wait:
+                    next_slot = time.perf_counter()
+                    for msg in frames[warmup : warmup + count]:
+                        next_slot += 0.001  # 1 kHz, the controller's rate
+                        before = resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw
+                        w0 = cpu_wait()
+                        t0 = time.perf_counter()
+                        tx.send(msg)  # timeout None, as the controller sends
+                        t1 = time.perf_counter()
+                        stalls.append(cpu_wait() - w0)
+                        durations.append(t1 - t0)
+                        sleeps += resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw - before
+                        read()
+                        time.sleep(max(0.0, next_slot - time.perf_counter()))
+            finally:
+                gc.enable()
+            during = tx.stats.dropped_by_peer
+
+            logger.send_signal(signal.SIGCONT)
+            kept = count - during[logger_name]  # what the stopped logger's queue held
+            out = read_logged(logger.stdout.fileno(), out, warmup + kept)
+            tx.send(frames[-1])  # the next frame reveals the loss to the logger
+            out = read_logged(logger.stdout.fileno(), out, warmup + kept + 1)
+            read()
+            total, dropped = tx.stats.frames_sent, tx.stats.dropped_by_peer
+            reader_stats = reader.stats
+
+            mute.stdin.write("stop\n")
+            mute.stdin.flush()
+            mute_held = int(mute.stdout.readline())
+    finally:
+        for proc in procs:
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGCONT)
+            proc.kill()
+            proc.wait()
+
+    # The sender never waited. A send takes ~20-50 us here; the bug blocked it for
+    # seconds, or forever. A blocked send sleeps (a voluntary context switch):
+    # there must be none. The times are perf_counter around each send less the
+    # time the thread was runnable but had no CPU (/proc schedstat): this shared
+    # 2-core VM takes the CPU away for 3-10 ms at any instant, often while a
+    # neighbour runs an emulator, and that is the host's stall, not the bus's.
+    # Even so the 1 ms bound is on the 99.9th percentile and the max gets 20 ms;
+    # a failure also shows the raw wall-clock figures.
+    own = sorted(d - s for d, s in zip(durations, stalls, strict=True))
+    wall = sorted(durations)
+    p999 = int(len(own) * 0.999) - 1
+    seen_as = f"(wall clock: p99.9 {wall[p999] * 1e6:.0f} us, max {wall[-1] * 1e6:.0f} us)"
+    assert sleeps == 0, f"send slept {sleeps} times {seen_as}"
+    assert own[p999] < 1e-3, f"99.9th percentile of send: {own[p999] * 1e6:.0f} us {seen_as}"
+    assert own[-1] < 20e-3, f"slowest send: {own[-1] * 1e6:.0f} us {seen_as}"
+
+    # Drops are counted per peer at the sender, and only for the peers that stopped.
+    assert total == warmup + count + 1
+    assert set(dropped) == {logger_name, mute_name}, dropped
+    assert dropped[mute_name] == total - mute_held and 1 <= mute_held <= queue_capacity()
+    assert dropped[logger_name] == during[logger_name] == count - kept
+    assert 1 <= kept <= queue_capacity()  # or this test checks nothing
+    assert tx.stats.dropped == sum(dropped.values())
+
+    # The logger printed what its queue held, then saw the gap (one warning line).
+    assert logged_seqs(out) == [*range(warmup + kept), warmup + count]
+    gap = re.search(rb"sequence gap from sender [0-9a-f]{8}: .*?, (\d+) frames lost", out)
+    assert gap is not None and int(gap.group(1)) == dropped[logger_name]
+
+    # The reading peer lost nothing meanwhile.
+    assert seen == list(range(total))
+    assert reader_stats.seq_gaps == 0 and reader_stats.frames_lost == 0
 
 
 def test_fileno_with_select_notifier_and_asyncio(base: Path) -> None:
@@ -382,7 +642,8 @@ STRESS_CHILD = textwrap.dedent(
     import can
 
     index, nprocs, count, base = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
-    bus = can.Bus(interface="unixcan", channel="stress", base_dir=base)
+    # reliable: a sender waits for a reader thread that falls behind
+    bus = can.Bus(interface="unixcan", channel="stress", base_dir=base, delivery="reliable")
     print("ready", flush=True)
     sys.stdin.readline()  # go: every peer is bound
     expected = {i: 0 for i in range(nprocs) if i != index}

@@ -18,18 +18,28 @@ length as in SocketCAN. The timestamp of a received message is the sender's
 ``time.time()`` at send (the instant the frame was "on the wire"), or the
 message's own timestamp with ``preserve_timestamps=True``.
 
-Delivery. Datagrams are not lost by the kernel: when a receiver's queue is full
-(it holds ``net.unix.max_dgram_qlen`` datagrams, 10 by default), ``send`` blocks
-until the receiver reads, up to its ``timeout`` (``None``: forever, ``0``: not
-at all), then raises :class:`UnixCanOperationError` naming the peers that did
-not get the frame (the others did). Frames from one sender arrive in order;
-receivers count sequence gaps (``stats.seq_gaps``) so a loss can never go
-unnoticed. A receiver that stops reading therefore slows every sender, as a
-receiver that never acknowledges would on a real bus: read from a thread (e.g.
-:class:`can.Notifier`) if the same process also sends a lot, and pass a send
-timeout where blocking is not acceptable. A peer that leaves removes its socket
-file (also at interpreter exit without ``shutdown()``); the socket of a process
-that died is removed by the next sender.
+Delivery. As on a CAN bus, a receiver that does not keep up loses frames and
+never slows a sender. ``send`` hands each frame to every peer without waiting
+(``MSG_DONTWAIT``); a peer whose kernel queue is full (it holds
+``net.unix.max_dgram_qlen`` + 1 datagrams, 11 by default) misses that frame, and
+only that peer. ``send`` does not raise for it and its ``timeout`` is unused: the
+sender counts the drop per peer (``stats.dropped``, ``stats.dropped_by_peer``; a
+warning at most once a second) and the receiver sees it as a gap in that
+sender's sequence numbers (``stats.seq_gaps``, ``stats.frames_lost``) at the next
+frame it gets from that sender: a sender numbers each frame once for all peers,
+so a frame one peer missed is a gap there although the others got it. With
+``delivery="reliable"``, for a tool that must not lose a frame it sends (e.g.
+``python -m can.player -i unixcan -c bench0 --bus-kwargs delivery=reliable``),
+``send`` instead waits while a peer's queue is full, up to its ``timeout`` in
+total (``None``: forever, ``0``: not at all), then raises
+:class:`UnixCanOperationError` naming the peers that did not get the frame (the
+others did): a stopped peer stalls that sender. The mode is the sender's own: a
+receiver cannot make others wait for it (a stopped tool would freeze the
+controller again), so a recorder that must see every frame reads from a thread
+(e.g. :class:`can.Notifier`) and checks ``stats.frames_lost``. Frames from one
+sender arrive in order. A peer that leaves removes its socket file (also at
+interpreter exit without ``shutdown()``); the socket of a process that died is
+removed by the next sender.
 
 Latency. ``recv`` polls the socket for ``busy_poll_us`` (default 100 us) before
 it sleeps, because waking a sleeping process costs tens of microseconds on a
@@ -43,8 +53,15 @@ Security. The base directory (``base_dir`` argument, else ``$DADHIL_UNIXCAN_DIR`
 else ``$XDG_RUNTIME_DIR/dadhil-unixcan``, else ``/tmp/dadhil-unixcan-<uid>``)
 must be owned by the user and not writable by group or others; channel
 directories are created mode 0700 and refused if group or others have any
-access; sockets are mode 0600. There is no network listener. Channel names are
-1 to 64 characters of ``[A-Za-z0-9_.-]`` starting with a letter, digit or ``_``.
+access; sockets are mode 0600. Symbolic links are never followed: a base or
+channel directory that is a link is refused (checked with ``lstat`` before
+anything is created in it, so a link planted in a shared ``/tmp`` cannot choose
+where the channel directory goes; the base's parent directories are taken as
+given), and a ``*.sock`` entry of the channel directory that is a link is not
+sent to (``stats.links_ignored`` counts them at the last scan). Other users
+cannot change those directories once checked: ``/tmp`` is sticky, and ours are
+writable by us only. There is no network listener. Channel names are 1 to 64
+characters of ``[A-Za-z0-9_.-]`` starting with a letter, digit or ``_``.
 
 Bus load. Each frame is costed with :mod:`dadhil.bus.busload` (worst-case bit
 stuffing, IFS included) at ``bitrate`` (default 1 Mbit/s) and, for CAN FD with
@@ -55,6 +72,9 @@ not locked against concurrent receivers: read from one thread for exact counts).
 Limits: one host, one user; no arbitration (frames are not reordered by ID and
 there is no bus-off or error-passive state), no ACK or retransmission, and the
 bit rate is used for accounting only: frames travel as fast as the host allows.
+A sender's socket buffer (``SO_SNDBUF``, capped by ``net.core.wmem_max``) also
+holds its frames waiting in peers' queues, so dozens of stalled peers at once
+would make it drop frames for every peer.
 Linux only (AF_UNIX datagram semantics and the socket-path limit of 107 bytes).
 """
 
@@ -74,9 +94,9 @@ import stat
 import struct
 import threading
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any, NoReturn
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal, NoReturn
 
 import can
 from can.bus import BusState, CanProtocol
@@ -87,6 +107,7 @@ from dadhil.errors import BusError
 
 __all__ = [
     "DEFAULT_BUSY_POLL_US",
+    "DELIVERY_MODES",
     "ENV_BASE_DIR",
     "UnixCanBus",
     "UnixCanInitializationError",
@@ -102,6 +123,10 @@ log = logging.getLogger(__name__)
 ENV_BASE_DIR = "DADHIL_UNIXCAN_DIR"
 #: Default time ``recv`` polls before it sleeps (see ``busy_poll_us``).
 DEFAULT_BUSY_POLL_US = 100.0
+#: Values of the ``delivery`` option: what ``send`` does when a peer's queue is full.
+DELIVERY_MODES = ("drop", "reliable")
+
+Delivery = Literal["drop", "reliable"]
 
 _CHANNEL_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
 _SOCK_SUFFIX = ".sock"
@@ -149,6 +174,15 @@ class UnixCanStats:
     ``busy_s`` is the bus time of every frame this instance sent or received from
     another instance, at the configured bit rates, so ``bus_load`` is the share of
     a real bus these frames would occupy.
+
+    Losses, seen from both ends: ``dropped`` counts frames this instance sent that
+    a peer did not get because its queue was full (dropped with
+    ``delivery="drop"``, timed out with ``"reliable"``), ``dropped_by_peer`` the
+    same per peer socket name (a peer stays listed after it leaves). ``seq_gaps``
+    counts breaks in another sender's sequence numbers seen here and
+    ``frames_lost`` the frames they skipped; a loss shows up at the next frame
+    from the same sender. ``links_ignored`` is the number of ``*.sock`` symbolic
+    links in the channel directory at the last scan (never sent to).
     """
 
     frames_sent: int
@@ -160,6 +194,10 @@ class UnixCanStats:
     seq_gaps: int
     malformed: int
     peers: int
+    dropped: int
+    dropped_by_peer: Mapping[str, int] = field(hash=False)  # a dict: not hashable
+    frames_lost: int
+    links_ignored: int
 
     @property
     def bus_load(self) -> float:
@@ -203,12 +241,20 @@ def _refuse(path: str, problem: str) -> UnixCanInitializationError:
 
 
 def _check_dir(path: str, *, private: bool) -> None:
-    """Raise unless ``path`` is a directory of ours that others cannot write
-    (``private``: cannot access at all)."""
+    """Raise unless ``path`` is a directory of ours, not a symbolic link, that
+    others cannot write (``private``: cannot access at all)."""
     try:
-        st = os.stat(path)
+        st = os.lstat(path)
     except OSError as exc:
         raise _refuse(path, exc.strerror or str(exc)) from exc
+    if stat.S_ISLNK(st.st_mode):
+        try:
+            target = repr(os.readlink(path))  # repr: a planted name may hold a newline
+        except OSError:
+            target = "?"
+        raise _refuse(
+            path, f"it is a symbolic link (to {target}); unixcan never follows links there"
+        )
     if not stat.S_ISDIR(st.st_mode):
         raise _refuse(path, "not a directory")
     uid = os.getuid()
@@ -225,11 +271,20 @@ def _check_dir(path: str, *, private: bool) -> None:
         )
 
 
-def _make_dir(path: str, *, private: bool) -> None:
+def _make_dir(path: str, *, private: bool, parents: bool) -> None:
+    """Create ``path`` (mode 0700) unless it exists, then :func:`_check_dir` it.
+
+    mkdir never follows a link at ``path`` itself (a link, even dangling, is
+    EEXIST), so a planted link is refused here with nothing created; with
+    ``parents`` missing parent directories are created too.
+    """
     try:
-        os.makedirs(path, mode=0o700, exist_ok=True)
+        if parents:
+            os.makedirs(path, mode=0o700, exist_ok=True)
+        else:
+            os.mkdir(path, mode=0o700)
     except FileExistsError:
-        pass  # not a directory: _check_dir says so
+        pass  # a link or not a directory: _check_dir says so
     except OSError as exc:
         raise _refuse(path, f"cannot create it: {exc.strerror or exc}") from exc
     _check_dir(path, private=private)
@@ -253,6 +308,11 @@ class UnixCanBus(can.BusABC):
     :param preserve_timestamps: send the message's own timestamp instead of the time of send.
     :param busy_poll_us: how long ``recv`` polls the socket before it sleeps, in
         microseconds (``0``: sleep at once). Polling trades CPU time for latency.
+    :param delivery: what ``send`` does when a peer's receive queue is full:
+        ``"drop"`` (default, as on a CAN bus: the frame is dropped for that peer
+        and counted, ``send`` never waits) or ``"reliable"`` (``send`` waits up
+        to its ``timeout``, then raises; for tools that must not lose a frame
+        they send). A string, so ``--bus-kwargs delivery=reliable`` works.
     :param can_filters: software filters, see :meth:`can.BusABC.set_filters`.
     :param kwargs: other python-can options (``timing`` is used for the bit rates;
         the rest are accepted and ignored).
@@ -268,6 +328,7 @@ class UnixCanBus(can.BusABC):
         base_dir: str | os.PathLike[str] | None = None,
         preserve_timestamps: bool = False,
         busy_poll_us: float | str = DEFAULT_BUSY_POLL_US,
+        delivery: Delivery | str = "drop",
         can_filters: can.typechecking.CanFilters | None = None,
         **kwargs: Any,
     ) -> None:
@@ -294,13 +355,20 @@ class UnixCanBus(can.BusABC):
                 f"unixcan: busy_poll_us must be >= 0, got {self.busy_poll_us}"
             )
         self._busy_poll_s = self.busy_poll_us * 1e-6
+        mode = str(delivery).strip().lower()
+        if mode not in DELIVERY_MODES:
+            raise UnixCanInitializationError(
+                f"unixcan: delivery must be one of {', '.join(DELIVERY_MODES)}, got {delivery!r}"
+            )
+        self.delivery: Delivery = "reliable" if mode == "reliable" else "drop"
+        self._reliable = self.delivery == "reliable"
         self.channel_name = name
 
         base = os.path.abspath(os.fspath(base_dir)) if base_dir is not None else default_base_dir()
         self.base_dir = base
         self.directory = os.path.join(base, name)
-        _make_dir(base, private=False)
-        _make_dir(self.directory, private=True)
+        _make_dir(base, private=False, parents=True)  # checked before the channel is made in it
+        _make_dir(self.directory, private=True, parents=False)
 
         self._id = secrets.randbits(32)
         self._name = f"{os.getpid()}-{self._id:08x}{_SOCK_SUFFIX}"
@@ -319,13 +387,15 @@ class UnixCanBus(can.BusABC):
 
         self._send_lock = threading.Lock()
         self._seq = 0
-        self._peers: list[str] = []
+        self._peers: list[str] = []  # replaced, never changed in place: send iterates it
+        self._links_ignored = 0
         self._dir_mtime_ns = -1
         self._unsettled = True
         self._snd_timeout = -1.0  # SO_SNDTIMEO value last set
         self._last_seq: dict[int, int] = {}
         self._costs: dict[int, tuple[int, float]] = {}
         self._last_warning = -1e9
+        self._last_drop_warning = -1e9
         self.reset_stats()
         super().__init__(channel=name, can_filters=can_filters, **kwargs)
 
@@ -363,7 +433,10 @@ class UnixCanBus(can.BusABC):
         self._bits_received = 0
         self._busy_received = 0.0
         self._seq_gaps = 0
+        self._frames_lost = 0
         self._malformed = 0
+        self._dropped = 0
+        self._dropped_by_peer: dict[str, int] = {}
 
     @property
     def stats(self) -> UnixCanStats:
@@ -378,6 +451,10 @@ class UnixCanBus(can.BusABC):
             seq_gaps=self._seq_gaps,
             malformed=self._malformed,
             peers=len(self._peers),
+            dropped=self._dropped,
+            dropped_by_peer=dict(self._dropped_by_peer),
+            frames_lost=self._frames_lost,
+            links_ignored=self._links_ignored,
         )
 
     def bus_load(self, elapsed_s: float | None = None) -> float:
@@ -408,24 +485,44 @@ class UnixCanBus(can.BusABC):
 
     def _refresh_peers(self) -> None:
         try:
-            mtime = os.stat(self.directory).st_mtime_ns
+            st = os.lstat(self.directory)
         except OSError as exc:
             raise UnixCanOperationError(
                 f"unixcan: channel directory {self.directory} is gone: {exc.strerror}"
             ) from exc
+        mtime = st.st_mtime_ns
         if mtime == self._dir_mtime_ns and not self._unsettled:
             return
-        with os.scandir(self.directory) as entries:
-            names = sorted(
-                e.name for e in entries if e.name.endswith(_SOCK_SUFFIX) and e.name != self._name
+        if not stat.S_ISDIR(st.st_mode):
+            raise UnixCanOperationError(
+                f"unixcan: channel directory {self.directory} was replaced by something "
+                "that is not a directory"
             )
-        self._peers = [os.path.join(self.directory, n) for n in names]
+        names: list[str] = []
+        links = 0
+        with os.scandir(self.directory) as entries:
+            for e in entries:
+                if not e.name.endswith(_SOCK_SUFFIX) or e.name == self._name:
+                    continue
+                if e.is_symlink():  # sendto would follow it out of the directory
+                    links += 1
+                else:
+                    names.append(e.name)
+        if links > self._links_ignored:
+            log.warning(
+                "unixcan %s: ignoring %d symbolic link(s) named *%s in %s",
+                self.channel_name,
+                links,
+                _SOCK_SUFFIX,
+                self.directory,
+            )
+        self._links_ignored = links
+        self._peers = [os.path.join(self.directory, n) for n in sorted(names)]
         self._dir_mtime_ns = mtime
         self._unsettled = time.time_ns() - mtime < _SETTLE_NS
 
     def _drop_peer(self, path: str, *, stale: bool) -> None:
-        with contextlib.suppress(ValueError):
-            self._peers.remove(path)
+        self._peers = [p for p in self._peers if p != path]
         if stale:
             # The process that bound it is gone (the file appears bound, see _open_socket).
             with contextlib.suppress(FileNotFoundError):
@@ -487,28 +584,38 @@ class UnixCanBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send ``msg`` to every instance on the channel.
 
-        Blocks while a receiver's queue is full, for at most ``timeout`` seconds
-        in total (``None``: no limit, ``0``: never), then raises
-        :class:`UnixCanOperationError` naming the receivers that missed the frame.
+        With ``delivery="drop"`` (the default) this never waits: a peer whose
+        receive queue is full misses the frame, which is counted in
+        :attr:`stats` (``dropped``, ``dropped_by_peer``), and ``timeout`` is unused.
+        With ``delivery="reliable"`` it waits while a peer's queue is full, for at
+        most ``timeout`` seconds in total (``None``: no limit, ``0``: never), then
+        raises :class:`UnixCanOperationError` naming the peers that missed the frame.
         """
         self._check_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()
-        deadline = None if timeout is None else time.monotonic() + max(timeout, 0.0)
+        reliable = self._reliable
+        if reliable and timeout is not None:
+            deadline: float | None = time.monotonic() + max(timeout, 0.0)
+        else:
+            deadline = None
         with self._send_lock:
             self._refresh_peers()
             self._seq = (self._seq + 1) & 0xFFFFFFFFFFFFFFFF
             datagram, (bits, busy) = self._encode(msg, self._seq, timestamp)
             sock = self._sock
             missed: list[str] = []
-            targets = list(self._peers)
+            targets = self._peers  # _drop_peer makes a new list: safe to iterate
             if self.receive_own_messages:
-                targets.append(self.path)
+                targets = [*targets, self.path]
             for path in targets:
                 try:
                     sock.sendto(datagram, socket.MSG_DONTWAIT, path)
                 except BlockingIOError:
-                    if not self._send_blocking(datagram, path, deadline):
+                    if reliable:
+                        if self._send_blocking(datagram, path, deadline):
+                            continue
                         missed.append(path)
+                    self._count_drop(path)
                 except OSError as exc:
                     self._send_failed(path, exc)
             self._frames_sent += 1
@@ -546,6 +653,26 @@ class UnixCanBus(can.BusABC):
         except OSError as exc:
             self._send_failed(path, exc)
         return True
+
+    def _count_drop(self, path: str) -> None:
+        """A peer missed a frame: its queue was full."""
+        name = os.path.basename(path)
+        by_peer = self._dropped_by_peer
+        by_peer[name] = by_peer.get(name, 0) + 1
+        self._dropped += 1
+        if self._reliable:
+            return  # send raises, naming the peer
+        now = time.monotonic()
+        if now - self._last_drop_warning >= 1.0:  # at most one line a second
+            self._last_drop_warning = now
+            log.warning(
+                "unixcan %s: dropping frames for peer %s, its receive queue is full "
+                "(%d dropped for it so far, %d for all peers)",
+                self.channel_name,
+                name,
+                by_peer[name],
+                self._dropped,
+            )
 
     def _send_failed(self, path: str, exc: OSError) -> None:
         """A send to one peer failed: drop a peer that is gone, raise anything else."""
@@ -674,16 +801,21 @@ class UnixCanBus(can.BusABC):
 
     def _sequence_gap(self, sender: int, seq: int, last: int) -> None:
         self._seq_gaps += 1
+        lost = seq - last - 1 if seq > last else 0
+        self._frames_lost += lost
         now = time.monotonic()
         if now - self._last_warning >= 1.0:  # at most one line a second
             self._last_warning = now
             log.warning(
-                "unixcan %s: sequence gap from sender %08x: %d after %d (%d gaps so far)",
+                "unixcan %s: sequence gap from sender %08x: %d after %d, %d frames lost "
+                "(%d gaps, %d frames lost so far)",
                 self.channel_name,
                 sender,
                 seq,
                 last,
+                lost,
                 self._seq_gaps,
+                self._frames_lost,
             )
 
     def _malformed_datagram(self, what: str) -> None:
@@ -732,11 +864,12 @@ class UnixCanBus(can.BusABC):
         """Channels that exist in the default base directory."""
         base = default_base_dir()
         try:
-            names = sorted(os.listdir(base))
+            with os.scandir(base) as entries:
+                names = sorted(
+                    e.name
+                    for e in entries
+                    if _CHANNEL_RE.fullmatch(e.name) and e.is_dir(follow_symlinks=False)
+                )
         except OSError:
             return []
-        return [
-            {"interface": "unixcan", "channel": name}
-            for name in names
-            if _CHANNEL_RE.fullmatch(name) and os.path.isdir(os.path.join(base, name))
-        ]
+        return [{"interface": "unixcan", "channel": name} for name in names]
