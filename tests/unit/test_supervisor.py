@@ -341,7 +341,7 @@ def test_counter_jump_beyond_the_limit_is_rejected_but_time_still_counted():
 
 
 def test_heartbeat_every_100_encoder_frames_and_from_the_timer_when_silent():
-    b = Bench(duration_s=1.0)
+    b = Bench(duration_s=1.0, encoder_timeout_periods=1000)  # 1 s: silence is allowed here
     b.to_running()
     beats = []
     for _ in range(300):
@@ -477,20 +477,46 @@ def test_a_corrupted_encoder_frame_in_place_of_a_valid_one_is_one_lost_period():
     assert out.cycle is not None and out.cycle.k == k0 + 2
 
 
-def test_frames_on_the_bus_after_the_encoders_deadline_prove_it_silent():
-    """A flood of other frames never makes the bus idle: bus time decides."""
+def test_an_encoder_silent_by_the_bus_clock_is_a_timeout_even_if_its_frame_came():
+    """The counter stepped by one and the bus time by 5 periods: the encoder was silent."""
     b = Bench()
     b.to_running()
     wall = 1000.0  # the bus's clock, unrelated to the shell's
     b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=wall)
-    fid = CODEC.frame_id("DRV1_STATUS")
-    for k in range(1, 6):  # statuses every 0.5 ms: within 3 periods, nothing happens
-        status = b.rig.drive(1, DriveState.ARMED)
-        b.sup.on_frame(b.t + k * 5e-4, fid, status, wall + k * 5e-4)
+    b.sup.on_encoder(b.t + 0.001, b.rig.encoder(), bus_time=wall + 0.001)
     assert b.sup.phase is Phase.RUNNING
-    b.sup.on_frame(b.t + 0.0031, fid, b.rig.drive(1, DriveState.ARMED), wall + 0.0031)
+    b.sup.on_encoder(b.t + 0.006, b.rig.encoder(), bus_time=wall + 0.006)
     assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_TIMEOUT
     assert "of bus time" in b.sup.safe.detail
+
+
+def test_frames_lost_on_the_way_to_us_are_not_a_silent_encoder():
+    """We stalled, our queue overflowed: 5 frames missing, the counter says so."""
+    b = Bench(duration_s=10.0)
+    b.to_running()
+    wall = 1000.0
+    k0 = b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=wall).cycle.k  # type: ignore[union-attr]
+    for _ in range(5):
+        b.rig.encoder()  # dropped for us
+    out = b.sup.on_encoder(b.t + 0.0002, b.rig.encoder(), bus_time=wall + 0.006)
+    assert b.sup.phase is Phase.RUNNING
+    assert out.cycle is not None and out.cycle.k == k0 + 6
+
+
+def test_a_busy_bus_cannot_hide_a_dead_encoder_beyond_the_drives_watchdog():
+    """Frames of ours keep waking the node (never idle): SAFE at 50 ms all the same."""
+    b = Bench()
+    b.to_running()
+    last = b.t
+    fid = CODEC.frame_id("DRV1_STATUS")
+    t = last
+    while t < last + 0.049:
+        t += 0.0005
+        b.sup.on_frame(t, fid, b.rig.drive(1, DriveState.ARMED))
+        b.sup.on_timer(t, bus_idle=False)
+    assert b.sup.phase is Phase.RUNNING
+    b.sup.on_timer(last + 0.0505, bus_idle=False)
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_TIMEOUT
 
 
 def _follow(b: Bench, readings) -> None:

@@ -235,6 +235,7 @@ class ControlLoop:
         self.bus.set_filters(
             [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.supervisor.ids]
         )
+        self._drain()
         self._wall_offset = time.time() - clock()
         self._emit(self.supervisor.start(clock()))
         gc.collect()
@@ -251,6 +252,18 @@ class ControlLoop:
             gc.unfreeze()
         self.summary = self._summarize()
         return self.summary
+
+    def _drain(self, limit: int = 10_000) -> int:
+        """Discard what queued up before the node listened (stale: never a cycle's input).
+
+        Between opening the bus and the first cycle the process builds its
+        controller; the frames of that time are old news, and their bus times
+        would read as an encoder that went silent.
+        """
+        n = 0
+        while n < limit and self.bus.recv(0) is not None:
+            n += 1
+        return n
 
     def _serve(self) -> None:
         """Wake-ups until the supervisor is done; no exception leaves with the drives armed.

@@ -191,6 +191,8 @@ class Output(NamedTuple):
 
 NOTHING = Output()
 
+BUSY_ENCODER_LIMIT_S = 0.05
+
 READS = ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS", "ESTOP")
 """The messages the controller node reads; every other frame is not its business."""
 
@@ -242,6 +244,9 @@ class Supervisor:
         self.bias = scenario.controller.bias_nm if self.dual else 0.0
         self._mode2 = DriveMode.TORQUE if self.dual else DriveMode.DISABLE
         self.encoder_timeout_s = options.encoder_timeout_periods * self.period
+        # However busy the bus keeps us, this long without a valid ENC_POS is SAFE: the
+        # drives' command watchdog (docs/design.md §4.6) has given up on us by then.
+        self._busy_limit_s = max(2.0 * self.encoder_timeout_s, BUSY_ENCODER_LIMIT_S)
         self._protocol = scenario.protocol
         self.rx = codec.receiver("CTRL", max_counter_jump=scenario.protocol.max_counter_jump)
         self._unpack_enc = self.rx.unpacker("ENC_POS")
@@ -278,6 +283,7 @@ class Supervisor:
         self.last_encoder_bus: float | None = None  # bus time of the last valid ENC_POS
         self._rejects: deque[float] = deque()
         self._last_counter: int | None = None
+        self._counter_step = 0  # of the last ENC_POS with a checked CRC
         self._k_enc = 0  # encoder frames since the start (heartbeat schedule)
         self._k_run = 0  # cycles since RUNNING
         self._armed_k = 0  # cycles since both drives reported ARMED (READY)
@@ -308,17 +314,12 @@ class Supervisor:
         """A frame read from the bus at ``t``; IDs that are not ours are ignored.
 
         ``bus_time``: when the frame was on the bus (its bus timestamp, any
-        clock, seconds), None when the interface gives none worth trusting. A
-        frame on the bus later than the encoder timeout after the last valid
-        ENC_POS proves the encoder silent, whatever is still queued: checked on
-        every frame, so a flood of other frames cannot hide it.
+        clock, seconds), None when the interface gives none worth trusting.
         """
         handler = self._dispatch.get(frame_id)
         if handler is None:
             return NOTHING
         p = self._begin()
-        if bus_time is not None and self._bus_timeout(t, bus_time):
-            return p.output()
         handler(t, data, bus_time)
         return p.output()
 
@@ -326,8 +327,6 @@ class Supervisor:
         self, t: float, data: bytes | bytearray, bus_time: float | None = None
     ) -> Output:
         p = self._begin()
-        if bus_time is not None and self._bus_timeout(t, bus_time):
-            return p.output()
         self._encoder_frame(t, data, bus_time)
         return p.output()
 
@@ -379,8 +378,10 @@ class Supervisor:
         """Time-driven rules, at every wake-up of the shell.
 
         ``bus_idle``: the bus had nothing queued until ``t``. The encoder timeout
-        is declared only then: a frame that waited in our queue while this
-        process was not scheduled is late, not missing.
+        is declared then: a frame that waited in our queue while this process
+        was not scheduled is late, not missing. On a busy bus (a flood of other
+        frames, never idle) it is declared at twice the timeout, and at least at
+        the drives' 50 ms command watchdog, whatever is queued.
         """
         p = self._begin()
         opt = self.options
@@ -417,7 +418,9 @@ class Supervisor:
                 f"drives not armed within {opt.arm_timeout_s:g} s of the first encoder frame "
                 f"({states})",
             )
-        elif bus_idle and self.phase is not Phase.INIT and t - last > self.encoder_timeout_s:
+        elif self.phase is not Phase.INIT and (
+            (bus_idle and t - last > self.encoder_timeout_s) or t - last > self._busy_limit_s
+        ):
             self._enter_safe(
                 t,
                 SafeCause.ENCODER_TIMEOUT,
@@ -480,27 +483,28 @@ class Supervisor:
             if self.phase not in (Phase.SAFE, Phase.STOPPED):
                 self._hold()
             return
+        last_bus = self.last_encoder_bus
         lost = self._frames_lost(data, bus_time)
         self._encoder_tick(t, bus_time)
+        if (
+            bus_time is not None
+            and last_bus is not None
+            and self._counter_step == 1
+            and bus_time - last_bus > self.encoder_timeout_s
+            and self.phase not in (Phase.INIT, Phase.SAFE, Phase.STOPPED)
+        ):
+            # The encoder sent nothing in between (its counter stepped by one), for
+            # longer than the timeout by the bus's clock: it was silent, even though
+            # this frame came. (Frames lost on the way to us step the counter more.)
+            self._enter_safe(
+                t,
+                SafeCause.ENCODER_TIMEOUT,
+                f"encoder timeout: ENC_POS silent for {(bus_time - last_bus) * 1e3:.1f} ms "
+                f"of bus time ({self.options.encoder_timeout_periods:g} periods)",
+            )
+            return
         if self.phase is not Phase.SAFE:
             self._cycle(t, counts, lost)
-
-    def _bus_timeout(self, t: float, bus_time: float) -> bool:
-        """True (and SAFE) when ``bus_time`` is past the encoder's deadline."""
-        last = self.last_encoder_bus
-        if (
-            last is None
-            or bus_time - last <= self.encoder_timeout_s
-            or self.phase in (Phase.INIT, Phase.SAFE, Phase.STOPPED)
-        ):
-            return False
-        self._enter_safe(
-            t,
-            SafeCause.ENCODER_TIMEOUT,
-            f"encoder timeout: no valid ENC_POS for {(bus_time - last) * 1e3:.1f} ms of bus "
-            f"time ({self.options.encoder_timeout_periods:g} periods)",
-        )
-        return True
 
     def _status1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
         self._status(t, 0, data)
@@ -634,8 +638,10 @@ class Supervisor:
         last = self._last_counter
         self._last_counter = counter
         if last is None:
+            self._counter_step = 0
             return 0
-        lost = max(0, (counter - last) % 16 - 1)
+        self._counter_step = (counter - last) % 16
+        lost = max(0, self._counter_step - 1)
         prev = self.last_encoder_bus
         if self.options.bus_time_is_plant_time and bus_time is not None and prev is not None:
             periods = round((bus_time - prev) / self.period)
