@@ -2,7 +2,8 @@
 
 Sub-commands: ``sim`` (one offline closed-loop run), ``compare`` (the
 ablation study), ``run`` (the real-time controller on a CAN bus), ``hil`` (the
-emulator and the controller together: the main job) and ``emulate`` (the
+emulator and the controller together: the main job), ``monitor`` (a live view of
+any bus), ``log`` (MCAP bus logs: ``info``, ``recover``) and ``emulate`` (the
 firmware emulator alone, as ``python -m firmware_sim``).
 
 Every error a user can cause ends as one line on stderr, ``dadhil: error: ...``,
@@ -29,6 +30,7 @@ from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemaining
 from rich.table import Table
 
 from dadhil import __version__
+from dadhil.app.logtool import add_log_commands
 from dadhil.bus.shell import (
     EXIT_FAULT,
     EXIT_USAGE,
@@ -490,6 +492,8 @@ def build_parser() -> argparse.ArgumentParser:
     mon.add_argument("--duration", type=number(0, lo_open=True), help="stop after S seconds")
     mon.add_argument("--force-terminal", action="store_true", help=argparse.SUPPRESS)
     mon.set_defaults(func=cmd_monitor)
+
+    add_log_commands(sub)
 
     sub.add_parser(
         "emulate", help="the firmware emulator (python -m firmware_sim); see dadhil emulate -h"

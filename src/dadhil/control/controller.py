@@ -83,6 +83,7 @@ class Controller(Protocol):
     u: float
     disturbance: float
     error: float
+    r: float  # the reference of the last step [rad]
     innovation: float  # reading minus its prediction [rad] (0 without a reading or a model)
 
     def reset(self) -> None: ...
@@ -135,6 +136,7 @@ class RegulatorController:
         self.disturbance = 0.0
         self.error = 0.0
         self.innovation = 0.0
+        self.r = 0.0
         self.kalman_converged_at: float | None = None
         if self.design.observer.kind == "kalman":
             self._kf = self._make_kalman()
@@ -194,6 +196,7 @@ class RegulatorController:
         self.u = u
         self.disturbance = d
         self.error = z[0] - r
+        self.r = r
         return self.allocation.split(u)
 
     def coast(self, t: float) -> None:
@@ -308,6 +311,7 @@ class PidController:
         self.disturbance = 0.0
         self.error = 0.0
         self.innovation = 0.0  # no model, nothing predicted
+        self.r = 0.0
 
     def coast(self, t: float) -> None:
         """A lost cycle: the PID has no model to predict with, so it keeps its state."""
@@ -331,6 +335,7 @@ class PidController:
         u = max(-g.u_max, min(g.u_max, u))
         self.u = u
         self.error = -e
+        self.r = r
         return self.allocation.split(u)
 
 

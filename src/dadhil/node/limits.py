@@ -53,6 +53,8 @@ class SensorCheck:
         self._big_u = limits.stuck_torque_fraction * u_max
         self._innovation_cycles = max(1, math.ceil(limits.innovation_s / period_s - 1e-9))
         self._stuck_cycles = max(1, math.ceil(limits.stuck_s / period_s - 1e-9))
+        self._rad = 2.0 * math.pi / counts_per_rev  # one count
+        self._speed_step = limits.max_speed_rad_s * period_s
         self._last: int | None = None
         self._periods = 0  # since the last reading
         self._innovating = 0  # cycles in a row beyond the innovation bound
@@ -77,8 +79,8 @@ class SensorCheck:
         self._last = counts
         self._periods = 0
         if last is not None:
-            moved = abs(counts - last) * (2.0 * math.pi / self.counts_per_rev)
-            bound = lim.max_speed_rad_s * elapsed * self.period + lim.jump_margin_rad
+            moved = abs(counts - last) * self._rad
+            bound = self._speed_step * elapsed + lim.jump_margin_rad
             if moved > bound:
                 return Breach(
                     LimitRule.JUMP,

@@ -190,6 +190,7 @@ class Output(NamedTuple):
 
 
 NOTHING = Output()
+_WIRE_MODE = {mode: int(mode) for mode in DriveMode}
 
 BUSY_ENCODER_LIMIT_S = 0.05
 
@@ -454,8 +455,12 @@ class Supervisor:
     # ---------------------------------------------------------------- handlers
 
     def _begin(self) -> _Pending:
-        self._p = _Pending()
-        return self._p
+        p = self._p  # one object, emptied per event: no allocation in the cycle
+        p.commands = None
+        p.frames.clear()
+        p.cycle = None
+        p.changes.clear()
+        return p
 
     def _encoder_frame(self, t: float, data: bytes | bytearray, bus_time: float | None) -> None:
         """One ENC_POS: a control cycle if it is valid.
@@ -608,9 +613,7 @@ class Supervisor:
             k, NO_READING if counts is None else counts, ctrl.u, tau1, tau2, ctrl.disturbance
         )
         self._k_run = k + 1
-        breach = self.sensor_check.cycle(
-            counts, lost + 1, ctrl.u, ctrl.innovation, ctrl.reference(tref)[0]
-        )
+        breach = self.sensor_check.cycle(counts, lost + 1, ctrl.u, ctrl.innovation, ctrl.r)
         if breach is not None:  # the commands above are replaced by the disarm
             self._enter_safe(t, _LIMIT_CAUSE[breach.rule], breach.detail)
             return
@@ -656,9 +659,10 @@ class Supervisor:
 
     def _commands(self, tau1: float, tau2: float, mode1: DriveMode, mode2: DriveMode) -> None:
         ids = self.cmd_ids
+        wire = _WIRE_MODE  # the packers want plain ints: an IntEnum costs them ~7 us
         self._p.commands = (
-            Frame(ids[0], self._pack1(tau1, mode1)),
-            Frame(ids[1], self._pack2(tau2, mode2)),
+            Frame(ids[0], self._pack1(tau1, wire[mode1])),
+            Frame(ids[1], self._pack2(tau2, wire[mode2])),
         )
         self._held = (tau1, tau2, mode1, mode2)
 
