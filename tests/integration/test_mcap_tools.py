@@ -4,7 +4,7 @@ python-can's logger, player and logconvert find the ``.mcap`` format through the
 entry points; ``kill -9`` of a recording logger loses at most the last 100 ms
 of frames and ``log recover`` makes the rest a complete file that the ``mcap``
 package's reader (with ``mcap-ros2-support``, not dadhil's code) opens.
-The log commands run as ``python -m dadhil.app.logtool`` (= ``dadhil log``).
+The log commands run as ``python -m dadhil log``.
 """
 
 from __future__ import annotations

@@ -10,8 +10,8 @@ cut), and writes ``OUT`` as a complete, indexed file
 where the input was cut. A truncated, garbage, empty or non-MCAP file is one
 line ``dadhil: error: ...`` and exit status 2, as every user error of ``dadhil``.
 
-Wiring: :func:`add_log_commands` adds ``log`` to the ``dadhil`` sub-commands;
-``python -m dadhil.app.logtool info FILE`` runs the same without it.
+Wiring: :func:`add_log_commands` adds ``log`` to the ``dadhil`` sub-commands
+(the command line's error handling makes every user error one line).
 """
 
 from __future__ import annotations
@@ -20,9 +20,7 @@ import argparse
 import contextlib
 import datetime
 import os
-import sys
 import tempfile
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -31,8 +29,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
 from dadhil.bus.mcaplog import MAGIC, McapFile, McapLogError, McapScan, open_log, scan
-from dadhil.bus.shell import EXIT_USAGE, OneLineParser
-from dadhil.errors import DadhilError
+from dadhil.bus.shell import OneLineParser
 
 _FOOTER_AND_MAGIC = 1 + 8 + 8 + 8 + 4 + len(MAGIC)
 _FOOTER_OPCODE = 0x02
@@ -414,25 +411,3 @@ def add_log_commands(subparsers: argparse._SubParsersAction) -> None:
     _add_sub_commands(
         log.add_subparsers(dest="log_command", required=True, parser_class=OneLineParser)
     )
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dadhil.app.logtool info FILE`` / ``recover IN OUT`` (as ``dadhil log``)."""
-    parser = OneLineParser(prog="dadhil log", description=__doc__.splitlines()[0])
-    _add_sub_commands(
-        parser.add_subparsers(dest="log_command", required=True, parser_class=OneLineParser)
-    )
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except DadhilError as exc:
-        print(f"dadhil: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except OSError as exc:
-        where = f" {exc.filename}" if exc.filename else ""
-        print(f"dadhil: error:{where} {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_USAGE
-
-
-if __name__ == "__main__":
-    sys.exit(main())
