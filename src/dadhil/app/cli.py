@@ -265,11 +265,7 @@ def _run_scenario(args: argparse.Namespace) -> Scenario:
 
 
 def _controller_bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    from dadhil.node.supervisor import can_filters
-    from dadhil.protocol.codec import Codec
-
-    kwargs: dict[str, Any] = {"can_filters": can_filters(Codec.load())}
-    kwargs.update(bus_kwargs(args.bus_kwargs))
+    kwargs = bus_kwargs(args.bus_kwargs)
     if args.spin_us is not None:
         kwargs["busy_poll_us"] = args.spin_us
     return kwargs
@@ -288,7 +284,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         rt_priority=args.rt_priority,
         cpu=args.cpu,
     )
-    bus = open_bus(args.interface, args.channel, args.bitrate, **_controller_bus_kwargs(args))
+    from dadhil.node.supervisor import can_filters
+    from dadhil.protocol.codec import Codec
+
+    kwargs = {"can_filters": can_filters(Codec.load()), **_controller_bus_kwargs(args)}
+    bus = open_bus(args.interface, args.channel, args.bitrate, **kwargs)
     with contextlib.ExitStack() as stack:
         telemetry = None
         if _wants_monitor(args):

@@ -29,7 +29,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import can
 import numpy as np
@@ -232,9 +232,8 @@ class ControlLoop:
         clock = time.perf_counter
         # Only our IDs reach recv: in the kernel on SocketCAN, in python-can elsewhere
         # (the shells also pass them at open, before anything can queue up).
-        self.bus.set_filters(
-            [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.supervisor.ids]
-        )
+        filters = cast("can.typechecking.CanFilters", self.supervisor.rx.can_filters())
+        self.bus.set_filters(filters)
         self._drain()
         self._wall_offset = time.time() - clock()
         self._emit(self.supervisor.start(clock()))

@@ -49,7 +49,7 @@ import logging
 import math
 from collections import deque
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
@@ -194,19 +194,14 @@ _WIRE_MODE = {mode: int(mode) for mode in DriveMode}
 
 BUSY_ENCODER_LIMIT_S = 0.05
 
-READS = ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS", "ESTOP")
-"""The messages the controller node reads; every other frame is not its business."""
 
+def can_filters(codec: Codec) -> list[dict[str, Any]]:
+    """python-can ``can_filters`` passing exactly what the node reads (its CTRL receiver).
 
-def can_filters(codec: Codec) -> list[dict[str, int | bool]]:
-    """python-can ``can_filters`` passing exactly :data:`READS` (in the kernel on SocketCAN).
-
-    Give them when the bus is opened: a busy bus would otherwise fill the
-    node's receive queue before its first cycle.
+    Give them when the bus is opened (in the kernel on SocketCAN): a busy bus
+    would otherwise fill the node's receive queue before its first cycle.
     """
-    return [
-        {"can_id": codec.frame_id(name), "can_mask": 0x7FF, "extended": False} for name in READS
-    ]
+    return codec.receiver("CTRL").can_filters()
 
 
 class _Pending:
@@ -263,8 +258,6 @@ class Supervisor:
             codec.frame_id("DRV2_STATUS"): self._status2,
             codec.frame_id("ESTOP"): self._estop_frame,
         }
-        self.ids = tuple(self._dispatch)
-        """The standard IDs this node reads (the shell passes them to the bus as filters)."""
         self._ramp_cycles = max(1, round(options.ramp_s / self.period))
         self._settle_cycles = round(options.settle_s / self.period)
         self._hb_cycles = max(1, round(options.heartbeat_period_s / self.period))
