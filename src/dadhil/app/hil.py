@@ -249,9 +249,14 @@ class HilResult:
 def run_hil(opts: HilOptions) -> HilResult:
     """Run the HIL demo; ``result.cause`` says why it ended in SAFE, if it did."""
     scenario = opts.scenario
-    timeout_ms = opts.encoder_timeout_ms
-    if timeout_ms is None and scenario.emulator.timing == "realtime":
+    timeout_ms: float | None
+    if opts.encoder_timeout_ms is not None:
+        timeout_ms, why = opts.encoder_timeout_ms, "as given"
+    elif scenario.emulator.timing == "realtime":
         timeout_ms = HIL_ENCODER_TIMEOUT_MS
+        why = "dadhil hil's default: tolerates host stalls, below the drives' 50 ms watchdog"
+    else:
+        timeout_ms, why = None, "lockstep default: wall-clock silence is a slow host"
     options = LoopOptions.for_run(
         scenario,
         duration_s=opts.duration_s,
@@ -320,13 +325,8 @@ def run_hil(opts: HilOptions) -> HilResult:
         if emu_file.exists():
             with contextlib.suppress(ValueError, OSError, DadhilError):
                 emulator = EmulatorSummary.from_dict(json.loads(emu_file.read_text()))
-        rule = f"{options.supervisor.encoder_timeout_periods * scenario.period_s * 1e3:g} ms, " + (
-            "dadhil hil's default: tolerates host stalls, below the drives' 50 ms watchdog"
-            if opts.encoder_timeout_ms is None and timeout_ms is not None
-            else "as given"
-            if opts.encoder_timeout_ms is not None
-            else "lockstep default: wall-clock silence is a slow host"
-        )
+        timeout_s = options.supervisor.encoder_timeout_periods * scenario.period_s
+        rule = f"{timeout_s * 1e3:g} ms, {why}"
         summary = HilSummary(
             loop.summary, emulator, scenario.emulator.timing, exit_detail, encoder_timeout=rule
         )
