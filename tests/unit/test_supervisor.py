@@ -605,3 +605,44 @@ def test_in_lockstep_the_counter_alone_decides():
     b.rig.encoder()  # one lost
     out = b.sup.on_encoder(b.t + 5.0, b.rig.encoder(), bus_time=1.0 + 5.0)  # a slow host
     assert out.cycle is not None and out.cycle.k == k0 + 2
+
+
+def test_the_running_hot_path_decides_as_the_general_path():
+    """RUNNING's inline path for the common ENC_POS equals the general handlers, event by event:
+    plain cycles, lost frames, a corrupted frame, a heartbeat, the end of the run."""
+
+    def run(hot: bool) -> tuple[list[Output], tuple]:
+        b = Bench(duration_s=0.3)
+        sup = b.sup
+        if not hot:
+
+            def general(t: float, data: bytes, bus_time: float | None) -> Output:
+                p = sup._begin()
+                out = sup._encoder_frame(t, data, bus_time)
+                return p.output() if out is None else out
+
+            sup._running_encoder = general  # type: ignore[method-assign]
+        b.to_running()
+        start = len(b.outputs)
+        for k in range(400):
+            counts = COUNTS0 + (k // 7) % 5 - 2  # it moves, within the plausible
+            data = b.rig.encoder(counts)
+            if k in (30, 31, 90):
+                continue  # lost on the way: the counter steps by 2, then 3
+            if k == 50:
+                data = corrupt(data)
+            b.t += T
+            out = sup.on_frame(b.t, CODEC.frame_id("ENC_POS"), data, 1000.0 + k * T)
+            b.outputs.append(out)
+            if sup.done:
+                break
+        state = (sup.phase, sup.lost_frames, sup.sequence_gaps, sup._k_run, sup._k_enc, sup.safe)
+        return b.outputs[start:], state
+
+    hot, hot_state = run(True)
+    general, general_state = run(False)
+    assert hot_state[0] is Phase.STOPPED and hot_state[1] == 4  # or this test checks nothing
+    assert sum(o.cycle is not None for o in hot) > 250
+    assert sum(bool(o.frames) for o in hot) >= 3  # heartbeats among the cycles
+    assert hot == general
+    assert hot_state == general_state

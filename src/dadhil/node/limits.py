@@ -15,7 +15,6 @@ import math
 from typing import NamedTuple
 
 from dadhil.config import LimitsConfig
-from dadhil.protocol.encoder import counts_to_rad
 
 
 class LimitRule(enum.Enum):
@@ -55,6 +54,11 @@ class SensorCheck:
         self._stuck_cycles = max(1, math.ceil(limits.stuck_s / period_s - 1e-9))
         self._rad = 2.0 * math.pi / counts_per_rev  # one count
         self._speed_step = limits.max_speed_rad_s * period_s
+        # The bounds as plain attributes: this runs in every control cycle.
+        self._jump_margin = limits.jump_margin_rad
+        self._innovation_rad = limits.innovation_rad
+        self._angle_limit = limits.angle_limit_rad
+        self._tracking_limit = limits.tracking_error_rad
         self._last: int | None = None
         self._periods = 0  # since the last reading
         self._innovating = 0  # cycles in a row beyond the innovation bound
@@ -69,18 +73,18 @@ class SensorCheck:
         commanded, ``innovation`` the observer's (rad), ``reference`` r(t).
         """
         lim = self.limits
-        self._periods += periods
+        elapsed = self._periods + periods
         if counts is None:
+            self._periods = elapsed
             self._stuck = 0  # no evidence either way
             return None
-        theta = counts_to_rad(counts, self.counts_per_rev)
+        theta = (counts + 0.5) * self._rad  # counts_to_rad, inline
         last = self._last
-        elapsed = self._periods
         self._last = counts
         self._periods = 0
         if last is not None:
             moved = abs(counts - last) * self._rad
-            bound = self._speed_step * elapsed + lim.jump_margin_rad
+            bound = self._speed_step * elapsed + self._jump_margin
             if moved > bound:
                 return Breach(
                     LimitRule.JUMP,
@@ -97,7 +101,7 @@ class SensorCheck:
                     f"encoder stuck: reading unchanged for {self._stuck} cycles while the drives "
                     f"push {abs(u):.3f} N m (limits.stuck_s {lim.stuck_s:g})",
                 )
-        if abs(innovation) > lim.innovation_rad:
+        if abs(innovation) > self._innovation_rad:
             self._innovating += 1
             if self._innovating >= self._innovation_cycles:
                 return Breach(
@@ -108,14 +112,14 @@ class SensorCheck:
                 )
         else:
             self._innovating = 0
-        if abs(theta) > lim.angle_limit_rad:
+        if abs(theta) > self._angle_limit:
             return Breach(
                 LimitRule.ENVELOPE,
                 f"position {theta:.4f} rad outside the envelope "
                 f"(limits.angle_limit_rad {lim.angle_limit_rad:g})",
             )
         error = theta - reference
-        if abs(error) > lim.tracking_error_rad:
+        if abs(error) > self._tracking_limit:
             return Breach(
                 LimitRule.TRACKING,
                 f"tracking error {error:.4f} rad beyond "

@@ -55,6 +55,7 @@ log = logging.getLogger("dadhil.node")
 SAFE_SEND_TIMEOUT_S = 0.01
 LOCKSTEP_WALL_TIMEOUT_S = 120.0  # start and arm timeouts of a lockstep run (wall clock)
 BUS_TIME_TOLERANCE_S = 2.0  # a frame's bus timestamp this far from our wall clock is not used
+_SAFE = Phase.SAFE  # a module global: Phase.SAFE costs ~170 ns per read on Python 3.11
 
 
 @dataclass(frozen=True)
@@ -327,7 +328,7 @@ class ControlLoop:
     def _emit(self, out: Output, rx: float = 0.0, bus_ts: float = 0.0) -> None:
         """Send what the supervisor returned: commands first, then the other frames."""
         sup = self.supervisor
-        timeout = SAFE_SEND_TIMEOUT_S if sup.phase is Phase.SAFE else None
+        timeout = SAFE_SEND_TIMEOUT_S if sup.phase is _SAFE else None
         send = self.bus.send
         try:
             cmds = out.commands
@@ -340,9 +341,28 @@ class ControlLoop:
                 # commands were out: a lockstep peer cannot answer before it.
                 wall = time.time()
                 send(m2, timeout)
-                if out.cycle is not None:
-                    self._record(out, rx, bus_ts, wall)
-                    if self.telemetry is not None and out.cycle.k % self._telemetry_cycles == 0:
+                cycle = out.cycle
+                if cycle is not None:
+                    # The cycle's record, inline (this is the loop's hot path).
+                    sent = time.perf_counter()
+                    lg = self.log
+                    i = lg.n
+                    if i < lg.capacity:
+                        lg.sent[i] = sent
+                        lg.done_wall[i] = time.time()
+                        lg.rx[i] = rx
+                        lg.sent_wall[i] = wall
+                        lg.bus_ts[i] = bus_ts
+                        (
+                            lg.k[i],
+                            lg.counts[i],
+                            lg.u[i],
+                            lg.tau1[i],
+                            lg.tau2[i],
+                            lg.disturbance[i],
+                        ) = cycle
+                        lg.n = i + 1
+                    if self.telemetry is not None and cycle.k % self._telemetry_cycles == 0:
                         self._telemetry(out)
             for frame in out.frames:
                 msg = can.Message(
@@ -388,21 +408,6 @@ class ControlLoop:
                 latency_us=(lg.sent[n - 1] - lg.rx[n - 1]) * 1e6,
             )
         self.telemetry.send(record)
-
-    def _record(self, out: Output, rx: float, bus_ts: float, wall: float) -> None:
-        lg = self.log
-        i = lg.n
-        if i >= lg.capacity:
-            return
-        cycle = out.cycle
-        assert cycle is not None
-        lg.sent[i] = time.perf_counter()
-        lg.done_wall[i] = time.time()
-        lg.rx[i] = rx
-        lg.sent_wall[i] = wall
-        lg.bus_ts[i] = bus_ts
-        lg.k[i], lg.counts[i], lg.u[i], lg.tau1[i], lg.tau2[i], lg.disturbance[i] = cycle
-        lg.n = i + 1
 
     # ---------------------------------------------------------------- results
 

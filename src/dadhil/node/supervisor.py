@@ -89,6 +89,13 @@ HEARTBEAT_STATE = {
 }
 """CTRL_HEARTBEAT State of each phase (the DBC has no STOPPED: it is the end of STOPPING)."""
 
+# The hot path's names for the phases. An enum member read through its class
+# (``Phase.RUNNING``) costs ~170 ns on Python 3.11 (the enum metaclass's
+# attribute hook), a module global ~15 ns; a cycle compares phases a dozen times.
+_INIT, _READY, _RUNNING = Phase.INIT, Phase.READY, Phase.RUNNING
+_STOPPED, _SAFE = Phase.STOPPED, Phase.SAFE
+_QUIET = frozenset((Phase.SAFE, Phase.STOPPED))  # phases without heartbeats
+
 
 class SafeCause(enum.Enum):
     """Why the node entered SAFE."""
@@ -190,6 +197,7 @@ class Output(NamedTuple):
 
 
 NOTHING = Output()
+_new = tuple.__new__
 _WIRE_MODE = {mode: int(mode) for mode in DriveMode}
 
 BUSY_ENCODER_LIMIT_S = 0.05
@@ -239,10 +247,18 @@ class Supervisor:
         self.dual = scenario.controller.drive == "dual"
         self.bias = scenario.controller.bias_nm if self.dual else 0.0
         self._mode2 = DriveMode.TORQUE if self.dual else DriveMode.DISABLE
+        # The packers want plain ints: an IntEnum costs them ~7 us.
+        self._mode1_run = DriveMode.TORQUE
+        self._wire_torque = int(DriveMode.TORQUE)
+        self._wire_mode2 = int(self._mode2)
+        self._end_s = options.duration_s - 1e-9
         self.encoder_timeout_s = options.encoder_timeout_periods * self.period
         # However busy the bus keeps us, this long without a valid ENC_POS is SAFE: the
         # drives' command watchdog (docs/design.md §4.6) has given up on us by then.
         self._busy_limit_s = max(2.0 * self.encoder_timeout_s, BUSY_ENCODER_LIMIT_S)
+        # A frame this soon after the last (bus time) is neither a timeout nor a
+        # counter wrap (see _frames_lost): the hot path needs no more checks.
+        self._on_time_s = min(self.encoder_timeout_s, 8.0 * self.period)
         self._protocol = scenario.protocol
         self.rx = codec.receiver("CTRL", max_counter_jump=scenario.protocol.max_counter_jump)
         self._unpack_enc = self.rx.unpacker("ENC_POS")
@@ -252,8 +268,9 @@ class Supervisor:
         self._hb = codec.encoder("CTRL_HEARTBEAT")
         self._estop = codec.encoder("ESTOP")
         self.cmd_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
+        self._enc_id = codec.frame_id("ENC_POS")
         self._dispatch = {
-            codec.frame_id("ENC_POS"): self._encoder_frame,
+            self._enc_id: self._encoder_frame,
             codec.frame_id("DRV1_STATUS"): self._status1,
             codec.frame_id("DRV2_STATUS"): self._status2,
             codec.frame_id("ESTOP"): self._estop_frame,
@@ -310,19 +327,19 @@ class Supervisor:
         ``bus_time``: when the frame was on the bus (its bus timestamp, any
         clock, seconds), None when the interface gives none worth trusting.
         """
+        if frame_id == self._enc_id and self.phase is _RUNNING:
+            return self._running_encoder(t, data, bus_time)
         handler = self._dispatch.get(frame_id)
         if handler is None:
             return NOTHING
         p = self._begin()
-        handler(t, data, bus_time)
-        return p.output()
+        out = handler(t, data, bus_time)
+        return p.output() if out is None else out
 
     def on_encoder(
         self, t: float, data: bytes | bytearray, bus_time: float | None = None
     ) -> Output:
-        p = self._begin()
-        self._encoder_frame(t, data, bus_time)
-        return p.output()
+        return self.on_frame(t, self._enc_id, data, bus_time)
 
     def on_status(self, t: float, drive: int, data: bytes | bytearray) -> Output:
         """DRV1_STATUS (``drive`` 1) or DRV2_STATUS (2)."""
@@ -455,8 +472,46 @@ class Supervisor:
         p.changes.clear()
         return p
 
-    def _encoder_frame(self, t: float, data: bytes | bytearray, bus_time: float | None) -> None:
-        """One ENC_POS: a control cycle if it is valid.
+    def _running_encoder(self, t: float, data: bytes | bytearray, bus_time: float | None) -> Output:
+        """ENC_POS in RUNNING: the hot path, whose time is the cycle's latency.
+
+        The common frame (valid, one counter step after the last, on time by
+        the bus's clock) is handled inline; anything else takes the general
+        path of :meth:`_encoder_frame`, with the same result.
+        """
+        try:
+            counts, _vel, _status = self._unpack_enc(data)
+        except FrameError as exc:
+            p = self._begin()
+            out = self._encoder_error(t, data, bus_time, exc)
+            return p.output() if out is None else out
+        counter = self._enc_counter(data)
+        last = self._last_counter
+        last_bus = self.last_encoder_bus
+        if (
+            last is None
+            or (counter - last) & 15 != 1
+            or (
+                bus_time is not None
+                and last_bus is not None
+                and bus_time - last_bus > self._on_time_s
+            )
+        ):
+            p = self._begin()
+            out = self._encoder_valid(t, data, bus_time, counts)
+            return p.output() if out is None else out
+        self._last_counter = counter
+        self._counter_step = 1
+        self.last_encoder_at = t
+        self.last_encoder_bus = bus_time
+        self._k_enc += 1
+        out = self._control(t, counts, 0)
+        return self._p.output() if out is None else out
+
+    def _encoder_frame(
+        self, t: float, data: bytes | bytearray, bus_time: float | None
+    ) -> Output | None:
+        """One ENC_POS: a control cycle if it is valid (see :meth:`_control` for the return).
 
         Only time and the counters of CRC-checked frames say how many cycles
         passed: a rejected frame (bad CRC or DLC, stale counter, a value out of
@@ -469,18 +524,26 @@ class Supervisor:
         """
         try:
             counts, _vel, _status = self._unpack_enc(data)
-        except CounterJumpError as exc:
-            self._reject(t, "ENC_POS", exc)
+        except FrameError as exc:
+            return self._encoder_error(t, data, bus_time, exc)
+        return self._encoder_valid(t, data, bus_time, counts)
+
+    def _encoder_error(
+        self, t: float, data: bytes | bytearray, bus_time: float | None, exc: FrameError
+    ) -> Output | None:
+        self._reject(t, "ENC_POS", exc)
+        if isinstance(exc, CounterJumpError):
             lost = self._frames_lost(data, bus_time)
             self._encoder_tick(t, bus_time)
-            if self.phase is not Phase.SAFE:
-                self._cycle(t, None, lost)
-            return
-        except FrameError as exc:
-            self._reject(t, "ENC_POS", exc)
-            if self.phase not in (Phase.SAFE, Phase.STOPPED):
-                self._hold()
-            return
+            if self.phase is not _SAFE:
+                return self._cycle(t, None, lost)
+        elif self.phase not in _QUIET:
+            self._hold()
+        return None
+
+    def _encoder_valid(
+        self, t: float, data: bytes | bytearray, bus_time: float | None, counts: int
+    ) -> Output | None:
         last_bus = self.last_encoder_bus
         lost = self._frames_lost(data, bus_time)
         self._encoder_tick(t, bus_time)
@@ -500,9 +563,10 @@ class Supervisor:
                 f"encoder timeout: ENC_POS silent for {(bus_time - last_bus) * 1e3:.1f} ms "
                 f"of bus time ({self.options.encoder_timeout_periods:g} periods)",
             )
-            return
-        if self.phase is not Phase.SAFE:
-            self._cycle(t, counts, lost)
+            return None
+        if self.phase is not _SAFE:
+            return self._cycle(t, counts, lost)
+        return None
 
     def _status1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
         self._status(t, 0, data)
@@ -559,12 +623,12 @@ class Supervisor:
 
     # ------------------------------------------------------------------ cycles
 
-    def _cycle(self, t: float, counts: int | None, lost: int) -> None:
+    def _cycle(self, t: float, counts: int | None, lost: int) -> Output | None:
         """One encoder frame: the commands of the phase, then the heartbeat if due."""
         ph = self.phase
-        if ph is Phase.RUNNING:
-            self._control(t, counts, lost)
-        elif ph is Phase.INIT:
+        if ph is _RUNNING:
+            return self._control(t, counts, lost)
+        if ph is Phase.INIT:
             self._commands(0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
             ready = (DriveState.IDLE, DriveState.ARMED)
             s1, s2 = self.drive_state
@@ -589,30 +653,58 @@ class Supervisor:
             if self._stop_k >= self.options.stop_cycles:
                 self._set_phase(t, Phase.STOPPED)
                 self.done = True
-        if self._k_enc % self._hb_cycles == 0 and self.phase not in (Phase.SAFE, Phase.STOPPED):
+        self._heartbeat_if_due(t)
+        return None
+
+    def _heartbeat_if_due(self, t: float) -> None:
+        if self._k_enc % self._hb_cycles == 0 and self.phase not in _QUIET:
             self._heartbeat(t)
 
-    def _control(self, t: float, counts: int | None, lost: int) -> None:
+    def _control(self, t: float, counts: int | None, lost: int) -> Output | None:
+        """One RUNNING cycle (the hot path: its output is the cycle's latency).
+
+        Returns the :class:`Output` itself for a plain cycle (two commands and
+        the record, nothing else pending), None after writing into the pending
+        output when the cycle did more (a heartbeat, the end of the run, SAFE).
+        """
         ctrl = self.controller
         period = self.period
-        for _ in range(lost):  # frames that never came: the drives held the command
-            ctrl.coast(self._k_run * period)
-            self._k_run += 1
         k = self._k_run
+        for _ in range(lost):  # frames that never came: the drives held the command
+            ctrl.coast(k * period)
+            k += 1
         tref = k * period
         tau1, tau2 = ctrl.step(tref, counts)
-        self._commands(tau1, tau2, DriveMode.TORQUE, self._mode2)
-        self._p.cycle = CycleRecord(
-            k, NO_READING if counts is None else counts, ctrl.u, tau1, tau2, ctrl.disturbance
+        u = ctrl.u
+        # tuple.__new__ builds the named tuples at half the cost of their constructors.
+        id1, id2 = self.cmd_ids
+        commands = (
+            _new(Frame, (id1, self._pack1(tau1, self._wire_torque))),
+            _new(Frame, (id2, self._pack2(tau2, self._wire_mode2))),
+        )
+        self._held = (tau1, tau2, self._mode1_run, self._mode2)
+        cycle = _new(
+            CycleRecord,
+            (k, NO_READING if counts is None else counts, u, tau1, tau2, ctrl.disturbance),
         )
         self._k_run = k + 1
-        breach = self.sensor_check.cycle(counts, lost + 1, ctrl.u, ctrl.innovation, ctrl.r)
+        # The rules look at what this cycle computed (its reading, innovation, u):
+        # on a breach the disarm replaces the commands before anything is sent.
+        breach = self.sensor_check.cycle(counts, lost + 1, u, ctrl.innovation, ctrl.r)
+        end = tref + period >= self._end_s
+        if breach is None and not end and self._k_enc % self._hb_cycles:
+            return _new(Output, (commands, (), cycle, ()))
+        p = self._begin()  # nothing is pending when a RUNNING cycle runs
+        p.commands = commands
+        p.cycle = cycle
         if breach is not None:  # the commands above are replaced by the disarm
             self._enter_safe(t, _LIMIT_CAUSE[breach.rule], breach.detail)
-            return
-        if tref + period >= self.options.duration_s - 1e-9:
+            return None
+        if end:
             self._set_phase(t, Phase.STOPPING)
             self._stop_k = 0
+        self._heartbeat_if_due(t)
+        return None
 
     def _encoder_tick(self, t: float, bus_time: float | None) -> None:
         if self.first_encoder_at is None:
