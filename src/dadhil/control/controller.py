@@ -82,7 +82,8 @@ class Controller(Protocol):
     allocation: Allocation
     u: float
     disturbance: float
-    error: float
+    error: float  # the estimated angle minus r [rad]
+    speed: float  # the estimated speed theta' [rad/s]
     r: float  # the reference of the last step [rad]
     innovation: float  # reading minus its prediction [rad] (0 without a reading or a model)
 
@@ -135,6 +136,7 @@ class RegulatorController:
         self._u_prev = 0.0
         self.disturbance = 0.0
         self.error = 0.0
+        self.speed = 0.0
         self.innovation = 0.0
         self.r = 0.0
         self.kalman_converged_at: float | None = None
@@ -196,6 +198,7 @@ class RegulatorController:
         self.u = u
         self.disturbance = d
         self.error = z[0] - r
+        self.speed = z[1]
         self.r = r
         return self.allocation.split(u)
 
@@ -310,6 +313,7 @@ class PidController:
         self.u = 0.0
         self.disturbance = 0.0
         self.error = 0.0
+        self.speed = 0.0
         self.innovation = 0.0  # no model, nothing predicted
         self.r = 0.0
 
@@ -320,7 +324,7 @@ class PidController:
         g = self.gains
         if counts is not None:
             self._y = counts_to_rad(counts, self.counts_per_rev)
-        r, _ = self.reference(t)
+        r, rd = self.reference(t)
         e = r - self._y
         if self._e_prev is None:
             self._e_prev = e
@@ -335,6 +339,7 @@ class PidController:
         u = max(-g.u_max, min(g.u_max, u))
         self.u = u
         self.error = -e
+        self.speed = rd - self._deriv  # the filtered e' = r' - theta'
         self.r = r
         return self.allocation.split(u)
 

@@ -111,6 +111,12 @@ def encoder_timeout_periods(timeout_ms: float | None, period_s: float, timing: s
     return 3.0 if timing == "realtime" else 10.0 / period_s
 
 
+_CYCLE_FLOATS = (
+    *("rx", "sent", "sent_wall", "done_wall", "bus_ts"),
+    *("u", "tau1", "tau2", "disturbance", "r", "theta_hat", "speed"),
+)
+
+
 @dataclass
 class CycleLog:
     """Preallocated per-cycle records of the RUNNING phase (no allocation per cycle)."""
@@ -127,12 +133,14 @@ class CycleLog:
     tau1: np.ndarray = field(init=False)
     tau2: np.ndarray = field(init=False)
     disturbance: np.ndarray = field(init=False)
+    r: np.ndarray = field(init=False)
+    theta_hat: np.ndarray = field(init=False)
+    speed: np.ndarray = field(init=False)
     n: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("rx", "sent", "sent_wall", "done_wall", "bus_ts", "u", "tau1", "tau2"):
+        for name in _CYCLE_FLOATS:
             setattr(self, name, np.zeros(self.capacity))
-        self.disturbance = np.zeros(self.capacity)
         self.counts = np.zeros(self.capacity, dtype=np.int64)
         self.k = np.zeros(self.capacity, dtype=np.int64)
 
@@ -360,6 +368,9 @@ class ControlLoop:
                             lg.tau1[i],
                             lg.tau2[i],
                             lg.disturbance[i],
+                            lg.r[i],
+                            lg.theta_hat[i],
+                            lg.speed[i],
                         ) = cycle
                         lg.n = i + 1
                     if self.telemetry is not None and cycle.k % self._telemetry_cycles == 0:

@@ -181,6 +181,9 @@ class CycleRecord(NamedTuple):
     tau1: float
     tau2: float
     disturbance: float
+    r: float  # the reference r(k T)
+    theta_hat: float  # the controller's estimates after this reading
+    speed: float
 
 
 class Output(NamedTuple):
@@ -676,6 +679,7 @@ class Supervisor:
         tref = k * period
         tau1, tau2 = ctrl.step(tref, counts)
         u = ctrl.u
+        r = ctrl.r
         # tuple.__new__ builds the named tuples at half the cost of their constructors.
         id1, id2 = self.cmd_ids
         commands = (
@@ -685,12 +689,22 @@ class Supervisor:
         self._held = (tau1, tau2, self._mode1_run, self._mode2)
         cycle = _new(
             CycleRecord,
-            (k, NO_READING if counts is None else counts, u, tau1, tau2, ctrl.disturbance),
+            (
+                k,
+                NO_READING if counts is None else counts,
+                u,
+                tau1,
+                tau2,
+                ctrl.disturbance,
+                r,
+                r + ctrl.error,
+                ctrl.speed,
+            ),
         )
         self._k_run = k + 1
         # The rules look at what this cycle computed (its reading, innovation, u):
         # on a breach the disarm replaces the commands before anything is sent.
-        breach = self.sensor_check.cycle(counts, lost + 1, u, ctrl.innovation, ctrl.r)
+        breach = self.sensor_check.cycle(counts, lost + 1, u, ctrl.innovation, r)
         end = tref + period >= self._end_s
         if breach is None and not end and self._k_enc % self._hb_cycles:
             return _new(Output, (commands, (), cycle, ()))
