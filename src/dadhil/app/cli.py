@@ -31,6 +31,8 @@ from rich.table import Table
 
 from dadhil import __version__
 from dadhil.app.logtool import add_log_commands
+from dadhil.app.recording import add_record_arguments, open_recorder, record_options
+from dadhil.app.rerun import add_rerun_command
 from dadhil.bus.shell import (
     EXIT_FAULT,
     EXIT_USAGE,
@@ -276,6 +278,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     _check_run_args(args)
     _check_outputs(args)
+    record = record_options(args)
     scenario = _run_scenario(args)
     options = LoopOptions.for_run(
         scenario,
@@ -307,7 +310,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                 )
             )
         try:
-            loop = run_controller(bus, scenario, options, telemetry=telemetry)
+            recorder = open_recorder(record, scenario, args.channel)
+            loop = run_controller(bus, scenario, options, telemetry=telemetry, recorder=recorder)
         finally:
             bus.shutdown()
     assert loop.summary is not None
@@ -373,6 +377,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
 
     _check_run_args(args)
     _check_outputs(args)
+    record = record_options(args)
     if (args.interface is None) != (args.channel is None):
         raise DadhilError("give both -i and -c, or neither (a private unixcan bus)")
     scenario = _run_scenario(args)
@@ -390,6 +395,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         cpu=args.cpu,
         emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
         encoder_timeout_ms=args.encoder_timeout_ms,
+        record=record,
     )
     summary = run_hil(opts).summary
     title = f"dadhil hil: {summary.loop.scenario} ({summary.timing})"
@@ -470,6 +476,7 @@ def build_parser() -> argparse.ArgumentParser:
             "period: a core busy, the lowest latency)",
         )
         p.add_argument("--json", metavar="OUT.json", help="write the summary")
+        add_record_arguments(p)
         p.add_argument(
             "--quiet", action="store_true", help="no live view (dadhil monitor), no tables"
         )
@@ -494,6 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
     mon.set_defaults(func=cmd_monitor)
 
     add_log_commands(sub)
+    add_rerun_command(sub)
 
     sub.add_parser(
         "emulate", help="the firmware emulator (python -m firmware_sim); see dadhil emulate -h"

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dadhil.app.recording import RecordOptions, open_recorder
 from dadhil.bus.shell import die_with_parent, open_bus
 from dadhil.config import Scenario, dump_scenario
 from dadhil.errors import DadhilError
@@ -103,6 +104,7 @@ class HilOptions:
     cpu: int | None = None
     emulator_args: tuple[str, ...] = ()
     encoder_timeout_ms: float | None = None
+    record: RecordOptions = field(default_factory=RecordOptions)  # --record, --foxglove
 
 
 @contextlib.contextmanager
@@ -305,6 +307,7 @@ def run_hil(opts: HilOptions) -> HilResult:
                     scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args
                 )
             )
+            recorder = open_recorder(opts.record, scenario, channel)
             bus = open_bus(interface, channel, opts.bitrate, **bus_kwargs)
             try:
                 loop = run_controller(
@@ -313,6 +316,7 @@ def run_hil(opts: HilOptions) -> HilResult:
                     options,
                     telemetry=None if telemetry is None else str(telemetry),
                     peer_alive=lambda: child.poll() is None,
+                    recorder=recorder,
                 )
             finally:
                 bus.shutdown()

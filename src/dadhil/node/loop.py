@@ -39,6 +39,7 @@ from dadhil.bus.timing import percentile
 from dadhil.config import Scenario
 from dadhil.control.metrics import scenario_metrics
 from dadhil.errors import DadhilError
+from dadhil.node.recorder import LoopRecorder, RecorderStats
 from dadhil.node.supervisor import (
     NO_READING,
     NOTHING,
@@ -191,12 +192,16 @@ class LoopSummary:
     last_encoder_wall: float | None
     metrics: dict[str, Any]  # dadhil.control.metrics over the RUNNING cycles (empty: none)
     timing: LoopTiming | None
+    recording: RecorderStats | None = None  # with --record / --foxglove
 
     def to_dict(self) -> dict[str, Any]:
-        out = {k: v for k, v in asdict(self).items() if k not in ("metrics", "timing")}
+        skip = ("metrics", "timing", "recording")
+        out = {k: v for k, v in asdict(self).items() if k not in skip}
         out.update(self.metrics)
         if self.timing is not None:
             out.update(asdict(self.timing))
+        if self.recording is not None:
+            out.update(self.recording.to_dict())
         return out
 
 
@@ -212,8 +217,10 @@ class ControlLoop:
         supervisor: Supervisor | None = None,
         peer_alive: Callable[[], bool] | None = None,
         telemetry: Telemetry | None = None,
+        recorder: LoopRecorder | None = None,
     ) -> None:
         self.bus = bus
+        self.recorder = recorder
         self.scenario = scenario
         self.options = options
         self.supervisor = supervisor or Supervisor(scenario, options.supervisor)
@@ -245,6 +252,8 @@ class ControlLoop:
         self.bus.set_filters(filters)
         self._drain()
         self._wall_offset = time.time() - clock()
+        if self.recorder is not None:
+            self.recorder.start(self.log, self.supervisor)
         self._emit(self.supervisor.start(clock()))
         gc.collect()
         gc.freeze()
@@ -258,7 +267,8 @@ class ControlLoop:
         finally:
             gc.enable()
             gc.unfreeze()
-        self.summary = self._summarize()
+            recording = None if self.recorder is None else self.recorder.stop()
+        self.summary = self._summarize(recording)
         return self.summary
 
     def _drain(self, limit: int = 10_000) -> int:
@@ -304,6 +314,7 @@ class ControlLoop:
         clock = time.perf_counter
         peer_alive = self.peer_alive
         offset = self._wall_offset
+        recorder = self.recorder
         idle = False
         while True:
             now = clock()
@@ -330,6 +341,8 @@ class ControlLoop:
             # A bus timestamp is evidence of bus time only if it is in our wall clock.
             bus_time = ts if abs(rx + offset - ts) < BUS_TIME_TOLERANCE_S else None
             out = sup.on_frame(rx, msg.arbitration_id, msg.data, bus_time)
+            if recorder is not None:  # before what it caused: the file is in causal order
+                recorder.received(msg)
             if out is not NOTHING:
                 emit(out, rx, ts)
 
@@ -349,6 +362,9 @@ class ControlLoop:
                 # commands were out: a lockstep peer cannot answer before it.
                 wall = time.time()
                 send(m2, timeout)
+                if self.recorder is not None:
+                    self.recorder.sent(wall, m1.arbitration_id, cmds[0].data)
+                    self.recorder.sent(wall, m2.arbitration_id, cmds[1].data)
                 cycle = out.cycle
                 if cycle is not None:
                     # The cycle's record, inline (this is the loop's hot path).
@@ -380,6 +396,8 @@ class ControlLoop:
                     arbitration_id=frame.frame_id, is_extended_id=False, data=frame.data
                 )
                 send(msg, timeout)
+                if self.recorder is not None:
+                    self.recorder.sent(time.time(), frame.frame_id, frame.data)
         except can.CanError as exc:
             if sup.phase is Phase.SAFE:
                 log.warning("SAFE frames could not be sent: %s", exc)
@@ -388,6 +406,8 @@ class ControlLoop:
         if out.changes:
             if self.safe_wall is None and any(c.new is Phase.SAFE for c in out.changes):
                 self.safe_wall = time.time()
+            if self.recorder is not None:
+                self.recorder.changed(out.changes, None if sup.safe is None else sup.safe.detail)
             if self.telemetry is not None:
                 self._telemetry(out)
 
@@ -422,7 +442,7 @@ class ControlLoop:
 
     # ---------------------------------------------------------------- results
 
-    def _summarize(self) -> LoopSummary:
+    def _summarize(self, recording: RecorderStats | None) -> LoopSummary:
         sup = self.supervisor
         sc = self.scenario
         lg = self.log
@@ -460,6 +480,7 @@ class ControlLoop:
             last_encoder_wall=None if last is None else last + self._wall_offset,
             metrics=metrics,
             timing=timing,
+            recording=recording,
         )
 
     def _timing(self, n: int, period: float, duration_s: float) -> LoopTiming:
@@ -497,16 +518,20 @@ def run_controller(
     *,
     telemetry: str | None = None,
     peer_alive: Callable[[], bool] | None = None,
+    recorder: LoopRecorder | None = None,
 ) -> ControlLoop:
     """Run one controller on ``bus`` with signal handling, real-time settings and telemetry.
 
     ``telemetry``: a Unix socket path a monitor (``dadhil monitor --telemetry``)
-    listens on; drawing never happens in this process. Returns the finished
+    listens on; drawing never happens in this process. ``recorder``: records
+    the run (``--record``, ``--foxglove``) from its own thread. Returns the finished
     loop: ``.summary`` is the :class:`LoopSummary` (its ``cause`` says why it
     went SAFE), ``.log`` the per-cycle records.
     """
     sender = Telemetry(telemetry) if telemetry else None
-    loop = ControlLoop(bus, scenario, options, peer_alive=peer_alive, telemetry=sender)
+    loop = ControlLoop(
+        bus, scenario, options, peer_alive=peer_alive, telemetry=sender, recorder=recorder
+    )
     for warning in apply_realtime(options.rt_priority, options.cpu):
         print(f"dadhil: warning: {warning}", file=sys.stderr)
     restore = install_stop_handlers(loop.request_stop)

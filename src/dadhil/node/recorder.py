@@ -37,6 +37,8 @@ The GIL
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import sys
 import threading
@@ -48,16 +50,17 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import can
 
-from dadhil.bus.mcaplog import McapWriter
 from dadhil.protocol.encoder import counts_to_rad
 
 if TYPE_CHECKING:
+    from dadhil.bus.mcaplog import McapWriter
     from dadhil.node.loop import CycleLog
     from dadhil.node.supervisor import PhaseChange, Supervisor
 
 log = logging.getLogger("dadhil.node")
 
 CONTROLLER_TOPIC = "/dadhil/controller"
+SUPERVISOR_METADATA = "dadhil.supervisor"  # the SupervisorOptions of the run, as JSON
 EVENTS_TOPIC = "/dadhil/events"
 SWITCH_INTERVAL_S = 2e-4
 DEFAULT_QUEUE = 1 << 16  # frames: 20 s of a 1 kHz run's traffic
@@ -196,14 +199,21 @@ class LoopRecorder:
             self.dropped += 1
 
     def changed(self, changes: Sequence[PhaseChange], cause: str | None) -> None:
-        """Phase changes (kept even when the frame queue is full: there are few)."""
+        """Phase changes; ``cause`` goes with a change to SAFE (kept even when the
+        frame queue is full: there are few)."""
         wall = time.time()
         for c in changes:
-            self._queue.append(("event", wall, c.old.value, c.new.value, cause))
+            why = cause if c.new.value == "SAFE" else None
+            self._queue.append(("event", wall, c.old.value, c.new.value, why))
 
     def start(self, cycle_log: CycleLog, supervisor: Supervisor) -> None:
+        """Begin: the supervisor's rules go into the MCAP file (``dadhil rerun`` needs them)."""
         self._log = cycle_log
         self._sup = supervisor
+        options = json.dumps(dataclasses.asdict(supervisor.options))
+        for sink in self.sinks:
+            if isinstance(sink, McapSink):
+                sink.writer.write_metadata(SUPERVISOR_METADATA, {"options": options})
         self._switch = sys.getswitchinterval()
         sys.setswitchinterval(min(self._switch, SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._run, name="dadhil-recorder", daemon=True)

@@ -1,0 +1,167 @@
+"""``--record FILE.mcap`` and ``--foxglove [HOST:PORT]`` of ``dadhil run`` / ``dadhil hil``.
+
+Builds the controller's :class:`~dadhil.node.recorder.LoopRecorder` with its
+sinks: an MCAP file (:class:`~dadhil.bus.mcaplog.McapWriter`: raw and decoded
+bus channels, ``/dadhil/controller``, ``/dadhil/events``) that starts with a
+``dadhil`` metadata record (scenario, configuration, package versions, git
+revision, command line) and the scenario and DBC as attachments; and a live
+Foxglove WebSocket server (:mod:`dadhil.node.live`) with the same channels.
+The output path is checked before the run, so a bad one never costs a run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import subprocess
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from dadhil import __version__
+from dadhil.config import Scenario, dump_scenario
+from dadhil.errors import DadhilError
+from dadhil.node.recorder import LoopRecorder, McapSink, Sink
+
+SCENARIO_ATTACHMENT = "scenario.toml"
+METADATA_NAME = "dadhil"
+DEFAULT_FOXGLOVE = "127.0.0.1:8765"
+_PACKAGES = ("numpy", "scipy", "control", "python-can", "cantools", "mcap", "filterpy")
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    """Where a run is recorded: an MCAP file, a live Foxglove server, or both."""
+
+    path: str | None = None
+    foxglove: str | None = None  # HOST:PORT
+    argv: tuple[str, ...] = ()
+
+    @property
+    def wanted(self) -> bool:
+        return self.path is not None or self.foxglove is not None
+
+
+def add_record_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--record",
+        metavar="FILE.mcap",
+        help="record the run: the controller's frames, cycles and phase changes",
+    )
+    parser.add_argument(
+        "--foxglove",
+        nargs="?",
+        const=DEFAULT_FOXGLOVE,
+        metavar="HOST:PORT",
+        help=f"live view in the Foxglove app over WebSocket (default {DEFAULT_FOXGLOVE})",
+    )
+
+
+def record_options(args: argparse.Namespace) -> RecordOptions:
+    """The options from the command line, checked now (before any run)."""
+    opts = RecordOptions(args.record, args.foxglove, tuple(sys.argv))
+    if opts.path is not None:
+        from dadhil.app.report import check_output_file
+
+        check_output_file(Path(opts.path), "recording", (".mcap",))
+    if opts.foxglove is not None:
+        host_port(opts.foxglove)
+    return opts
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """``HOST:PORT`` (or ``:PORT``, ``PORT``) as a pair; a bad one is a one-line error."""
+    host, sep, port_text = text.rpartition(":")
+    if not sep:
+        host, port_text = "", text
+    try:
+        port = int(port_text)
+    except ValueError:
+        port = -1
+    if not 0 <= port <= 65535:
+        raise DadhilError(f"--foxglove {text}: expected HOST:PORT with a port in 0..65535")
+    return host or "127.0.0.1", port
+
+
+def git_revision() -> str:
+    """The git revision of the dadhil checkout this runs from ('' when not a checkout)."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    if out.returncode != 0:
+        return ""
+    rev = out.stdout.strip()
+    dirty = subprocess.run(
+        ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+        capture_output=True,
+        text=True,
+        timeout=5,
+        check=False,
+    )
+    return rev + ("-dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+
+
+def run_metadata(scenario: Scenario, argv: Sequence[str], channel: object) -> dict[str, str]:
+    """The ``dadhil`` metadata record of a recording."""
+    meta = {
+        "scenario": scenario.name,
+        "scenario_source": str(scenario.source),
+        "rate_hz": f"{scenario.loop.rate_hz:g}",
+        "timing": scenario.emulator.timing,
+        "drive": scenario.controller.drive,
+        "law": scenario.controller.law,
+        "observer": scenario.controller.observer,
+        "can_channel": str(channel),
+        "dadhil": __version__,
+        "python": sys.version.split()[0],
+        "git_revision": git_revision(),
+        "command": " ".join(argv),
+    }
+    for name in _PACKAGES:
+        try:
+            meta[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            meta[name] = ""
+    return meta
+
+
+def open_recorder(
+    opts: RecordOptions, scenario: Scenario, channel: str | None
+) -> LoopRecorder | None:
+    """The recorder of one run, its file started (metadata, attachments), or None."""
+    if not opts.wanted:
+        return None
+    sinks: list[Sink] = []
+    try:
+        if opts.path is not None:
+            from dadhil.bus.mcaplog import McapWriter
+
+            writer = McapWriter(opts.path)
+            writer.write_metadata(METADATA_NAME, run_metadata(scenario, opts.argv, channel))
+            writer.attach(SCENARIO_ATTACHMENT, "application/toml", dump_scenario(scenario).encode())
+            sinks.append(McapSink(writer))
+        if opts.foxglove is not None:
+            from dadhil.node.live import FoxgloveSink
+
+            host, port = host_port(opts.foxglove)
+            live = FoxgloveSink(host, port, channel_name=channel)
+            print(
+                f"dadhil: Foxglove live view on ws://{host}:{live.port} "
+                "(Foxglove app: Open connection, Foxglove WebSocket)",
+                file=sys.stderr,
+            )
+            sinks.append(live)
+    except BaseException:
+        for sink in sinks:
+            sink.close()
+        raise
+    return LoopRecorder(sinks, channel)

@@ -1,0 +1,232 @@
+"""``dadhil rerun FILE.mcap``: the controller again, offline, on a recorded run's frames.
+
+What it is for
+    The regression check of a controller change against bench logs. The
+    recording of ``dadhil run/hil --record`` holds every frame the controller
+    received and sent, in causal order (each received frame before the
+    commands it caused), the scenario (attachment ``scenario.toml``) and the
+    supervisor's rules (metadata ``dadhil.supervisor``). A fresh
+    :class:`~dadhil.node.supervisor.Supervisor` (the pure core: no bus, no
+    clock) is fed the received frames with their timestamps as its time, and
+    each RUNNING cycle's commands are compared with the commands recorded after
+    the same frame: decoded torques through the DBC, cycle by cycle. For the
+    same scenario and version, ``max_torque_diff`` is 0 exactly; ``--scenario``
+    re-runs a changed design on the same readings.
+
+Limits
+    The readings are the recorded ones: a changed controller's different
+    torques do not move the recorded plant (open loop on the recorded
+    closed-loop data). Timer-driven behaviour (the heartbeat while the
+    encoder is silent, the SAFE window) is replayed at frame arrivals only, so
+    a run that ended in SAFE is compared up to its SAFE entry.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import tempfile
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import can
+from mcap.records import Attachment, Metadata
+
+from dadhil.bus.mcaplog import McapLogError, McapReader, open_log, scan
+from dadhil.config import Scenario, load_scenario
+from dadhil.errors import DadhilError
+from dadhil.node.recorder import SUPERVISOR_METADATA
+from dadhil.node.supervisor import Phase, Supervisor, SupervisorOptions
+from dadhil.protocol.codec import Codec
+
+SCENARIO_ATTACHMENT = "scenario.toml"
+
+
+@dataclass(frozen=True)
+class RecordedRun:
+    """What a controller recording holds for a re-run."""
+
+    frames: list[can.Message]  # file order
+    metadata: dict[str, dict[str, str]]
+    attachments: dict[str, bytes]
+
+
+def read_recording(path: str | os.PathLike[str]) -> RecordedRun:
+    """Frames, metadata and attachments of an MCAP file (a cut file: its complete part)."""
+    name = os.fspath(path)
+    with McapReader(name) as reader:
+        frames = [msg for _, msg in reader.frames()]
+    metadata: dict[str, dict[str, str]] = {}
+    attachments: dict[str, bytes] = {}
+    with open_log(name) as f:
+        for record in scan(f, name):
+            if isinstance(record, Metadata):
+                metadata[record.name] = dict(record.metadata)
+            elif isinstance(record, Attachment):
+                attachments[record.name] = bytes(record.data)
+    return RecordedRun(frames, metadata, attachments)
+
+
+def recorded_scenario(run: RecordedRun, source: str) -> Scenario:
+    """The scenario of the recording (its ``scenario.toml`` attachment)."""
+    text = run.attachments.get(SCENARIO_ATTACHMENT)
+    if text is None:
+        raise McapLogError(
+            f"{source}: no {SCENARIO_ATTACHMENT} attachment (not a dadhil run --record "
+            "recording?): give --scenario"
+        )
+    with tempfile.TemporaryDirectory(prefix="dadhil-rerun-") as tmp:
+        file = Path(tmp) / SCENARIO_ATTACHMENT
+        file.write_bytes(text)
+        return load_scenario(str(file))
+
+
+def recorded_options(run: RecordedRun, source: str) -> SupervisorOptions:
+    meta = run.metadata.get(SUPERVISOR_METADATA)
+    if meta is None or "options" not in meta:
+        raise McapLogError(
+            f"{source}: no {SUPERVISOR_METADATA} metadata: not recorded by dadhil run/hil --record"
+        )
+    try:
+        values = json.loads(meta["options"])
+        known = {f.name for f in fields(SupervisorOptions)}
+        return SupervisorOptions(**{k: v for k, v in values.items() if k in known})
+    except (ValueError, TypeError) as exc:
+        raise McapLogError(
+            f"{source}: {SUPERVISOR_METADATA} metadata does not parse: {exc}"
+        ) from None
+
+
+@dataclass(frozen=True)
+class RerunReport:
+    """The comparison, cycle by cycle; :meth:`to_dict` is its JSON."""
+
+    file: str
+    scenario: str
+    frames_fed: int
+    cycles_compared: int
+    cycles_unmatched: int  # re-run cycles without recorded commands after their frame
+    max_torque_diff: float
+    max_torque_diff_k: int | None
+    rms_torque_diff: float
+    mode_mismatches: int
+    rerun_phase: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def rerun(path: str | os.PathLike[str], scenario: Scenario | None = None) -> RerunReport:
+    """Feed the recorded received frames to a fresh supervisor and compare the commands."""
+    name = os.fspath(path)
+    run = read_recording(name)
+    options = recorded_options(run, name)
+    if scenario is None:
+        scenario = recorded_scenario(run, name)
+    codec = Codec.load()
+    sup = Supervisor(scenario, options, codec=codec)
+    decoder = codec.receiver(messages=["DRV1_CMD", "DRV2_CMD"])
+    cmd_ids = set(sup.cmd_ids)
+    started = False
+    pending: tuple[int, list[tuple[float, int]]] | None = None  # the cycle's k, its commands
+    fed = compared = unmatched = mismatched_modes = 0
+    worst, worst_k, sq = 0.0, None, 0.0
+    for msg in run.frames:
+        t = msg.timestamp
+        if msg.is_rx:
+            if pending is not None:
+                unmatched += 1
+                pending = None
+            if not started:
+                sup.start(t)
+                started = True
+            sup.on_timer(t)
+            out = sup.on_frame(t, msg.arbitration_id, msg.data, t)
+            fed += 1
+            if out.cycle is not None and out.commands is not None and sup.phase is not Phase.SAFE:
+                values = []
+                for frame in out.commands:
+                    decoder.reset()
+                    _, (tau, mode) = decoder.unpack(frame.frame_id, frame.data)
+                    values.append((float(tau), int(mode)))
+                pending = (out.cycle.k, values)
+        elif msg.arbitration_id in cmd_ids and pending is not None:
+            decoder.reset()
+            try:
+                _, (tau, mode) = decoder.unpack(msg.arbitration_id, bytes(msg.data))
+            except DadhilError:
+                continue
+            k, values = pending
+            index = 0 if msg.arbitration_id == sup.cmd_ids[0] else 1
+            want_tau, want_mode = values[index]
+            diff = abs(float(tau) - want_tau)
+            if diff > worst:
+                worst, worst_k = diff, k
+            sq += diff * diff
+            if int(mode) != want_mode:
+                mismatched_modes += 1
+            if index == 1:
+                compared += 1
+                pending = None
+        if sup.done:
+            break
+    n = max(1, 2 * compared)
+    return RerunReport(
+        file=name,
+        scenario=scenario.name,
+        frames_fed=fed,
+        cycles_compared=compared,
+        cycles_unmatched=unmatched,
+        max_torque_diff=worst,
+        max_torque_diff_k=worst_k,
+        rms_torque_diff=math.sqrt(sq / n),
+        mode_mismatches=mismatched_modes,
+        rerun_phase=sup.phase.value,
+    )
+
+
+def format_report(report: RerunReport) -> str:
+    lines = [
+        f"{report.file}: {report.cycles_compared} cycles re-run with scenario {report.scenario}",
+        f"  max |torque difference| {report.max_torque_diff:.6g} N m"
+        + ("" if report.max_torque_diff_k is None else f" (cycle {report.max_torque_diff_k})"),
+        f"  rms torque difference   {report.rms_torque_diff:.6g} N m",
+        f"  drive-mode mismatches   {report.mode_mismatches}",
+    ]
+    if report.cycles_unmatched:
+        lines.append(f"  {report.cycles_unmatched} cycles had no recorded commands after them")
+    return "\n".join(lines)
+
+
+def cmd_rerun(args: argparse.Namespace) -> int:
+    from dadhil.app.report import check_output_file, save_json
+
+    if args.json:
+        check_output_file(Path(args.json), "JSON")
+    scenario = load_scenario(args.scenario) if args.scenario else None
+    report = rerun(args.file, scenario)
+    if report.cycles_compared == 0:
+        raise McapLogError(f"{args.file}: no recorded control cycle to compare")
+    if args.json:
+        save_json(Path(args.json), report.to_dict())
+    if not args.quiet:
+        print(format_report(report))
+    return 0
+
+
+def add_rerun_command(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "rerun",
+        help="re-run the controller offline on a recorded run and compare its torques",
+        description="Feed the frames a recorded controller received (dadhil run/hil --record) "
+        "to the controller again, offline, and compare its torque commands with the recorded "
+        "ones cycle by cycle: max_torque_diff is 0 for the same scenario and version.",
+    )
+    p.add_argument("file", metavar="FILE.mcap", help="a recording of dadhil run/hil --record")
+    p.add_argument("--scenario", help="re-run this scenario instead of the recorded one")
+    p.add_argument("--json", metavar="OUT.json", help="write the comparison")
+    p.add_argument("--quiet", action="store_true", help="print nothing on success")
+    p.set_defaults(func=cmd_rerun)

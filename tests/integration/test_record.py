@@ -1,0 +1,142 @@
+"""``dadhil hil --record`` and ``dadhil rerun``: a recorded run, read without dadhil's code, re-run.
+
+The recording is opened with the ``mcap`` package's reader and
+``mcap-ros2-support``'s decoder (raw frames) and ``json`` (the other topics):
+no dadhil decoder. The re-run of the recorded run gives the recorded torques
+exactly; a changed scenario does not.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from dadhil.node.recorder import CONTROLLER_SCHEMA, CONTROLLER_TOPIC, EVENTS_TOPIC
+
+pytestmark = pytest.mark.integration
+
+DADHIL = [sys.executable, "-m", "dadhil"]
+
+
+def dadhil(*args: str, timeout: float = 180) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*DADHIL, *args], capture_output=True, text=True, timeout=timeout, check=False
+    )
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    """One lockstep HIL run of 1.5 s, recorded, with its summary."""
+    tmp = tmp_path_factory.mktemp("rec")
+    mcap, summary = tmp / "run.mcap", tmp / "run.json"
+    res = dadhil(
+        "hil", "--quiet", "--timing", "lockstep", "--duration", "1.5",
+        "--record", str(mcap), "--json", str(summary),
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    return mcap, json.loads(summary.read_text())
+
+
+def test_every_channel_decodes_without_our_code(recorded: tuple[Path, dict]) -> None:
+    mcap, summary = recorded
+    topics: Counter[str] = Counter()
+    cycles = []
+    ids: Counter[int] = Counter()
+    with mcap.open("rb") as f:
+        reader = make_reader(f)
+        ros2 = DecoderFactory()
+        for schema, channel, message in reader.iter_messages():
+            topics[channel.topic] += 1
+            if channel.message_encoding == "cdr":
+                assert schema is not None and schema.name == "can_msgs/msg/Frame"
+                decode = ros2.decoder_for("cdr", schema)
+                assert decode is not None
+                decoded = decode(message.data)
+                ids[decoded.id] += 1
+                assert len(decoded.data) == 8
+            else:
+                record = json.loads(message.data)
+                if channel.topic == CONTROLLER_TOPIC:
+                    assert set(CONTROLLER_SCHEMA["required"]) <= set(record)
+                    cycles.append(record)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        attachments = {a.name for a in reader.iter_attachments()}
+    assert summary["cycles"] > 1000  # or this test checks nothing
+    assert summary["record_dropped_frames"] == 0 and summary["record_error"] is None
+    assert len(cycles) == summary["cycles"] == summary["recorded_cycles"]
+    assert [c["k"] for c in cycles] == list(range(len(cycles)))
+    # Every cycle's frame and its two commands are in the raw frames.
+    assert ids[0x181] >= len(cycles)
+    assert ids[0x101] == ids[0x102] >= len(cycles)
+    assert topics["/can/hil/frames"] == summary["recorded_frames"]
+    assert topics[EVENTS_TOPIC] >= 3  # INIT -> READY -> RUNNING -> STOPPING ...
+    assert topics["/can/hil/ENC_POS"] == ids[0x181]
+    assert meta["dadhil"]["scenario"] == "paper"
+    assert meta["dadhil"]["timing"] == "lockstep"
+    assert "options" in meta["dadhil.supervisor"]
+    assert {"scenario.toml", "dadhil.dbc"} <= attachments
+    # The recorded figures are the controller's: its RMSE from the records equals the summary's.
+    e = [c["e"] for c in cycles if c["e"] is not None and c["t"] >= 0.0]
+    assert len(e) > 1000
+    assert max(abs(c["theta"] - c["r"] - c["e"]) for c in cycles if c["e"] is not None) < 1e-12
+
+
+def test_rerun_of_the_recording_gives_the_recorded_torques(
+    recorded: tuple[Path, dict], tmp_path: Path
+) -> None:
+    mcap, summary = recorded
+    out = tmp_path / "rerun.json"
+    res = dadhil("rerun", str(mcap), "--json", str(out), "--quiet")
+    assert res.returncode == 0, res.stderr
+    report = json.loads(out.read_text())
+    assert report["cycles_compared"] == summary["cycles"] > 1000
+    assert report["max_torque_diff"] == 0.0
+    assert report["mode_mismatches"] == 0 and report["cycles_unmatched"] == 0
+    assert report["rerun_phase"] == "STOPPED"
+
+
+def test_rerun_with_a_changed_controller_differs(
+    recorded: tuple[Path, dict], tmp_path: Path
+) -> None:
+    mcap, _ = recorded
+    changed = tmp_path / "pid.toml"
+    changed.write_text('base = "paper"\nname = "paper-pid"\n\n[controller]\nlaw = "pid"\n')
+    out = tmp_path / "rerun.json"
+    res = dadhil("rerun", str(mcap), "--scenario", str(changed), "--json", str(out), "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(out.read_text())["max_torque_diff"] > 1e-3
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"", "empty"),
+        (b"not an mcap file at all, just text\n" * 4, "not an MCAP file"),
+        (b"\x89MCAP0\r\n" + b"\x01" * 10, ""),
+    ],
+)
+def test_rerun_of_a_bad_file_is_one_line_exit_2(
+    tmp_path: Path, content: bytes, message: str
+) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(content)
+    res = dadhil("rerun", str(bad))
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("dadhil: error:"), res.stderr
+    assert message.lower() in lines[0].lower()
+
+
+def test_a_bad_record_path_is_refused_before_the_run(tmp_path: Path) -> None:
+    for path in (tmp_path / "missing" / "run.mcap", tmp_path / "run.txt"):
+        res = dadhil("hil", "--quiet", "--duration", "0.5", "--record", str(path), timeout=60)
+        assert res.returncode == 2, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert not path.exists()
