@@ -140,3 +140,60 @@ def test_a_bad_record_path_is_refused_before_the_run(tmp_path: Path) -> None:
         assert res.returncode == 2, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1, res.stderr
         assert not path.exists()
+
+
+def test_dadhil_record_writes_every_frame_of_a_bus_until_sigint(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import signal
+    import time
+
+    import can
+
+    from dadhil.bus.unixcan import ENV_BASE_DIR
+    from dadhil.protocol.codec import Codec
+
+    base = tmp_path / "u"
+    base.mkdir(mode=0o700)
+    monkeypatch.setenv(ENV_BASE_DIR, str(base))
+    out = tmp_path / "bus.mcap"
+    proc = subprocess.Popen(
+        [*DADHIL, "record", "-i", "unixcan", "-c", "recbus", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        enc = Codec.load().encoder("ENC_POS")
+        with can.Bus(interface="unixcan", channel="recbus", delivery="reliable") as bus:
+            deadline = time.monotonic() + 60
+            while not bus.peers:  # type: ignore[attr-defined]
+                if time.monotonic() > deadline:
+                    pytest.fail("dadhil record never joined the bus")
+                time.sleep(0.05)
+            time.sleep(0.5)
+            sent = [enc.pack(100 + k, 0.0, 0) for k in range(300)]
+            for data in sent:
+                bus.send(can.Message(arbitration_id=0x181, is_extended_id=False, data=data))
+                time.sleep(0.001)
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, stderr
+    assert "stopped by SIGINT" in stdout
+    ros2 = DecoderFactory()
+    got, decoded_ok = [], 0
+    with out.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding == "cdr":
+                decode = ros2.decoder_for("cdr", schema)
+                assert decode is not None
+                got.append(bytes(decode(message.data).data))
+            elif channel.topic == "/can/recbus/ENC_POS":
+                decoded_ok += json.loads(message.data)["e2e"] == "ok"
+    assert got == sent
+    assert decoded_ok == len(sent)

@@ -31,7 +31,12 @@ from rich.table import Table
 
 from dadhil import __version__
 from dadhil.app.logtool import add_log_commands
-from dadhil.app.recording import add_record_arguments, open_recorder, record_options
+from dadhil.app.recording import (
+    add_record_arguments,
+    add_record_command,
+    open_recorder,
+    record_options,
+)
 from dadhil.app.rerun import add_rerun_command
 from dadhil.bus.shell import (
     EXIT_FAULT,
@@ -502,6 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_log_commands(sub)
     add_rerun_command(sub)
+    add_record_command(sub)
 
     sub.add_parser(
         "emulate", help="the firmware emulator (python -m firmware_sim); see dadhil emulate -h"

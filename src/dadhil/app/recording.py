@@ -19,6 +19,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import can
+
 from dadhil import __version__
 from dadhil.config import Scenario, dump_scenario
 from dadhil.errors import DadhilError
@@ -165,3 +167,133 @@ def open_recorder(
             sink.close()
         raise
     return LoopRecorder(sinks, channel)
+
+
+# ------------------------------------------------------------------ dadhil record
+
+
+@dataclass(frozen=True)
+class BusRecording:
+    """What ``dadhil record`` wrote."""
+
+    file: str
+    frames: int
+    duration_s: float
+    stopped_by: str | None  # the signal, or None when --duration ran out
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "file": self.file,
+            "frames": self.frames,
+            "duration_s": self.duration_s,
+            "stopped_by": self.stopped_by,
+        }
+
+
+def record_bus(
+    interface: str | None,
+    channel: str | None,
+    path: str,
+    *,
+    bitrate: int | None = None,
+    kwargs: dict[str, object] | None = None,
+    duration_s: float | None = None,
+    argv: Sequence[str] = (),
+) -> BusRecording:
+    """Record every frame of one bus into ``path`` with decoded channels, until a signal.
+
+    A python-can :class:`can.Notifier` hands each frame to the MCAP writer
+    (raw ``/can/<channel>/frames`` and the decoded topics of the DBC); the
+    writer finishes a chunk every 50 ms, so ``kill -9`` loses at most the last
+    100 ms (``dadhil log recover`` completes the file).
+    """
+    import threading
+    import time
+
+    from dadhil.bus.mcaplog import McapWriter
+    from dadhil.bus.shell import install_stop_handlers, open_bus
+
+    bus = open_bus(interface, channel, bitrate, **(kwargs or {}))
+    stop = threading.Event()
+    stopped_by: list[str] = []
+
+    def on_stop(name: str) -> None:
+        stopped_by.append(name)
+        stop.set()
+
+    restore = install_stop_handlers(on_stop)
+    try:
+        writer = McapWriter(path)
+        meta = {
+            "recorder": "dadhil record",
+            "interface": str(interface),
+            "can_channel": str(channel),
+            "dadhil": __version__,
+            "git_revision": git_revision(),
+            "command": " ".join(argv),
+        }
+        writer.write_metadata(METADATA_NAME, meta)
+        counter = _Counter()
+        notifier = can.Notifier(bus, [writer, counter], timeout=0.05)
+        start = time.monotonic()
+        try:
+            stop.wait(duration_s)
+        finally:
+            notifier.stop()
+            writer.stop()
+        return BusRecording(
+            path, counter.n, time.monotonic() - start, stopped_by[0] if stopped_by else None
+        )
+    finally:
+        restore()
+        bus.shutdown()
+
+
+class _Counter(can.Listener):
+    """Counts the frames (the notifier calls it from its thread)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.n += 1
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from dadhil.app.report import check_output_file
+    from dadhil.bus.shell import bus_kwargs
+
+    check_output_file(Path(args.file), "recording", (".mcap",))
+    result = record_bus(
+        args.interface,
+        args.channel,
+        args.file,
+        bitrate=args.bitrate,
+        kwargs=bus_kwargs(args.bus_kwargs),
+        duration_s=args.duration,
+        argv=tuple(sys.argv),
+    )
+    if not args.quiet:
+        how = f"stopped by {result.stopped_by}" if result.stopped_by else "duration reached"
+        print(
+            f"dadhil record: {result.frames} frames in {result.duration_s:.1f} s to "
+            f"{result.file} ({how})"
+        )
+    return 0
+
+
+def add_record_command(subparsers: argparse._SubParsersAction) -> None:
+    from dadhil.bus.shell import add_bus_arguments, number
+
+    p = subparsers.add_parser(
+        "record",
+        help="record any CAN bus to MCAP, raw and decoded, until Ctrl-C",
+        description="Record every frame of a bus into FILE.mcap: the raw frames as ROS 2 "
+        "can_msgs/msg/Frame and one decoded JSON topic per DBC message (python -m can.logger "
+        "writes the raw frames only). Ctrl-C or SIGTERM ends the file cleanly.",
+    )
+    add_bus_arguments(p, required=True)
+    p.add_argument("file", metavar="FILE.mcap", help="the file to write (replaced)")
+    p.add_argument("--duration", type=number(0, lo_open=True), help="stop after S seconds")
+    p.add_argument("--quiet", action="store_true", help="print nothing on success")
+    p.set_defaults(func=cmd_record)
