@@ -7,6 +7,7 @@
 #   peer.json          tools/vm/peer_check.py: cansend -> python-can socketcan -> codec
 #   emulator.log/.json python -m firmware_sim -i socketcan -c vcan0 --timing lockstep
 #   run.json, run.err  python -m dadhil run -i socketcan -c vcan0 --timing lockstep
+#   run.mcap           its --record: the frames the controller received and sent
 #   rcvlist.txt        the kernel's CAN filter lists (/proc/net/can/rcvlist_fil, _sff)
 #                      taken during the controller's run, after the release
 #   cangen.err         cangen's messages (the flood; cangen.pid its process)
@@ -76,7 +77,8 @@ stamp emulator_ready
 FOREIGN=$!
 
 "$PY" -m dadhil run -i socketcan -c vcan0 --scenario paper --timing lockstep \
-    --duration "$DURATION" --quiet --json "$OUT/run.json" > "$OUT/run.out" 2> "$OUT/run.err"
+    --duration "$DURATION" --quiet --json "$OUT/run.json" --record "$OUT/run.mcap" \
+    > "$OUT/run.out" 2> "$OUT/run.err"
 echo $? > "$OUT/rc.run"
 stamp run_done
 kill $FOREIGN 2>/dev/null
