@@ -12,6 +12,9 @@ Three runs of `dadhil hil` on a private unixcan bus, realtime timing:
 4. The live view's cost: 1 kHz runs of --view-s seconds with the monitor
    (``dadhil monitor`` in its own process, drawing on a pseudo-terminal, as on a
    person's screen) and with ``--quiet``, alternating, --view-pairs times.
+5. The recording's cost: the same with ``--record FILE.mcap`` (the recorder
+   thread in the controller's process) and without, alternating; and with
+   ``--foxglove`` (the live WebSocket server, no client) and without.
 
 Prints a table; --json writes every figure.
 
@@ -26,10 +29,12 @@ import json
 import os
 import pty
 import sys
+import tempfile
 import threading
 from typing import Any
 
 from dadhil.app.hil import HilOptions, run_hil
+from dadhil.app.recording import RecordOptions
 from dadhil.app.sim import simulate
 from dadhil.config import load_scenario
 
@@ -58,6 +63,7 @@ def hil(
     timeout_ms: float | None,
     spin_us: float | None = None,
     monitor: bool = False,
+    record: RecordOptions | None = None,
 ) -> dict[str, Any]:
     screen = None
     if monitor:  # a terminal for the monitor to draw on, read and discarded
@@ -71,13 +77,15 @@ def hil(
         bus_kwargs={} if spin_us is None else {"busy_poll_us": spin_us},
         monitor=monitor,
         monitor_stderr=screen,
+        record=record or RecordOptions(),
     )
     try:
         summary = run_hil(opts).summary.to_dict()
     finally:
         if screen is not None:
             os.close(screen)
-    out = {k: summary.get(k) for k in (*TIMING_KEYS, *TRACK_KEYS, "cause")}
+    keys = (*TIMING_KEYS, *TRACK_KEYS, "cause", "record_dropped_frames", "recorded_frames")
+    out = {k: summary.get(k) for k in keys}
     emu = summary.get("emulator") or {}
     out["emulator"] = {k: v for k, v in emu.items() if not isinstance(v, dict | list)}
     return out
@@ -102,6 +110,8 @@ def main() -> int:
     )
     ap.add_argument("--view-s", type=float, default=20.0, help="length of each live-view run")
     ap.add_argument("--view-pairs", type=int, default=2, help="monitor/quiet pairs")
+    ap.add_argument("--record-pairs", type=int, default=2, help="record/no-record pairs")
+    ap.add_argument("--foxglove-pairs", type=int, default=1, help="foxglove/no-foxglove pairs")
     ap.add_argument("--json", metavar="OUT.json")
     args = ap.parse_args()
     tmo = args.encoder_timeout_ms or None
@@ -128,13 +138,32 @@ def main() -> int:
         result[f"view_on_{i}"] = hil(args.scenario, args.view_s, 1000.0, tmo, monitor=True)
         result[f"view_off_{i}"] = hil(args.scenario, args.view_s, 1000.0, tmo)
     view_keys = [f"view_{w}_{i}" for i in range(args.view_pairs) for w in ("on", "off")]
+    print(f"5) the recording: {args.record_pairs} x ({s:g} s with, {s:g} s without)", flush=True)
+    with tempfile.TemporaryDirectory(prefix="bench-hil-") as tmp:
+        for i in range(args.record_pairs):
+            rec = RecordOptions(path=os.path.join(tmp, f"run{i}.mcap"))
+            result[f"record_on_{i}"] = hil(args.scenario, s, 1000.0, tmo, record=rec)
+            result[f"record_off_{i}"] = hil(args.scenario, s, 1000.0, tmo)
+            size = os.path.getsize(rec.path or "")
+            result[f"record_on_{i}"]["file_bytes"] = size
+            os.unlink(rec.path or "")
+    for i in range(args.foxglove_pairs):
+        live = RecordOptions(foxglove="127.0.0.1:0")
+        result[f"foxglove_on_{i}"] = hil(args.scenario, s, 1000.0, tmo, record=live)
+        result[f"foxglove_off_{i}"] = hil(args.scenario, s, 1000.0, tmo)
+    pair_keys = [
+        f"{kind}_{w}_{i}"
+        for kind, n_pairs in (("record", args.record_pairs), ("foxglove", args.foxglove_pairs))
+        for i in range(n_pairs)
+        for w in ("on", "off")
+    ]
 
     print()
     print(
         f"{'run':15s} {'cycles':>7s} {'lat p50':>8s} {'lat p99':>8s} {'missed':>8s} "
         f"{'gaps>3T':>8s} {'max gap':>8s} {'cause'}"
     )
-    for key in ("long_1khz", "long_1khz_spin", "fast_2khz", *view_keys):
+    for key in ("long_1khz", "long_1khz_spin", "fast_2khz", *view_keys, *pair_keys):
         r = result[key]
         print(
             f"{key:15s} {r['cycles']:7d} {r['latency_p50_us']:7.0f}u {r['latency_p99_us']:7.0f}u "
@@ -156,22 +185,38 @@ def main() -> int:
     result["missed_fraction"] = result["long_1khz"]["missed_fraction"]
     result["rmse_rad"] = t["hil"]["rmse_rad"]
     result["rmse_steady_rad"] = t["hil"]["rmse_steady_rad"]
+    for kind, n_pairs, label in (
+        ("view", args.view_pairs, "live view (dadhil monitor)"),
+        ("record", args.record_pairs, "--record FILE.mcap"),
+        ("foxglove", args.foxglove_pairs, "--foxglove"),
+    ):
+        if not n_pairs:
+            continue
+        for w in ("on", "off"):
+            runs = [result[f"{kind}_{w}_{i}"] for i in range(n_pairs)]
+            result[f"{kind}_{w}_missed_fraction"] = sum(r["missed_cycles"] for r in runs) / max(
+                1, sum(r["cycles"] for r in runs)
+            )
+            result[f"{kind}_{w}_latency_p99_us"] = max(r["latency_p99_us"] or 0.0 for r in runs)
+            result[f"{kind}_{w}_latency_p50_us"] = max(r["latency_p50_us"] or 0.0 for r in runs)
+        on, off = result[f"{kind}_on_latency_p99_us"], result[f"{kind}_off_latency_p99_us"]
+        result[f"{kind}_p99_ratio"] = on / off if off else None
+        print(
+            f"{label} on: missed {100 * result[f'{kind}_on_missed_fraction']:.3f} %, "
+            f"latency p50/p99 (worst run) {result[f'{kind}_on_latency_p50_us']:.0f}/{on:.0f} us; "
+            f"off: {100 * result[f'{kind}_off_missed_fraction']:.3f} %, "
+            f"{result[f'{kind}_off_latency_p50_us']:.0f}/{off:.0f} us"
+        )
+    if args.record_pairs:
+        dropped = sum(
+            result[f"record_on_{i}"]["record_dropped_frames"] or 0 for i in range(args.record_pairs)
+        )
+        result["record_dropped_frames"] = dropped
+        print(f"recording: {dropped} frames dropped by the recorder's queue")
     if args.json:
         os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(result, fh, indent=2)
-    for w in ("on", "off"):
-        runs = [result[f"view_{w}_{i}"] for i in range(args.view_pairs)]
-        result[f"view_{w}_missed_fraction"] = sum(r["missed_cycles"] for r in runs) / max(
-            1, sum(r["cycles"] for r in runs)
-        )
-        result[f"view_{w}_latency_p99_us"] = max(r["latency_p99_us"] or 0.0 for r in runs)
-    print(
-        f"live view on: missed {100 * result['view_on_missed_fraction']:.3f} %, "
-        f"latency p99 (worst run) {result['view_on_latency_p99_us']:.0f} us; "
-        f"off: {100 * result['view_off_missed_fraction']:.3f} %, "
-        f"{result['view_off_latency_p99_us']:.0f} us"
-    )
     causes = [result[k].get("cause") for k in ("long_1khz", "long_1khz_spin", "fast_2khz")]
     failed = [c for c in (*causes, t["hil"].get("cause")) if c]
     return 1 if failed else 0

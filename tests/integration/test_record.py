@@ -8,6 +8,7 @@ exactly; a changed scenario does not.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import sys
@@ -197,3 +198,28 @@ def test_dadhil_record_writes_every_frame_of_a_bus_until_sigint(
                 decoded_ok += json.loads(message.data)["e2e"] == "ok"
     assert got == sent
     assert decoded_ok == len(sent)
+
+
+def test_report_of_the_recorded_run(recorded: tuple[Path, dict], tmp_path: Path) -> None:
+    """``dadhil report`` on a real recording: every figure, and the run's own RMSE."""
+    mcap, summary = recorded
+    out = tmp_path / "report"
+    res = dadhil("report", str(mcap), "--out", str(out), "--quiet")
+    assert res.returncode == 0, res.stderr
+    for name in ("angle", "error", "disturbance", "torques", "latency", "bus_load"):
+        assert (out / f"{name}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    figures = json.loads((out / "summary.json").read_text())
+    text = json.dumps(figures)
+    assert "rmse_rad" in text  # or this test checks nothing
+    assert abs(_find(figures, "rmse_rad") - summary["rmse_rad"]) <= 1e-9
+    assert (out / "summary.md").read_text().startswith("# Run report")
+
+
+def _find(tree: object, key: str) -> float:
+    if isinstance(tree, dict):
+        if key in tree and isinstance(tree[key], int | float):
+            return float(tree[key])
+        for value in tree.values():
+            with contextlib.suppress(KeyError):
+                return _find(value, key)
+    raise KeyError(key)

@@ -37,6 +37,7 @@ from dadhil.app.recording import (
     open_recorder,
     record_options,
 )
+from dadhil.app.logreport import add_report_command
 from dadhil.app.rerun import add_rerun_command
 from dadhil.bus.shell import (
     EXIT_FAULT,
@@ -507,6 +508,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_log_commands(sub)
     add_rerun_command(sub)
+    add_report_command(sub)
     add_record_command(sub)
 
     sub.add_parser(

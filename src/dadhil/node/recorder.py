@@ -22,7 +22,7 @@ Channels written (besides the bus channels of the MCAP writer)
     cycle's wall time once its commands were out): ``k``, ``t`` (reference
     time k T), ``counts`` (null for a predicted cycle), ``theta`` (the reading,
     rad), ``r``, ``e`` (theta - r), ``theta_hat``, ``omega_hat`` (the
-    controller's estimates), ``disturbance`` (estimated load torque, N m), ``u``,
+    controller's estimates), ``disturbance`` (the observer's d, rad/s^2), ``u``,
     ``tau1``, ``tau2`` (N m), ``latency_us`` (frame read to both commands sent),
     ``phase`` (the phase the cycle ran in: RUNNING; the node's phase changes are
     the other topic). ``/dadhil/events`` (``dadhil.PhaseChange``): ``old``, ``new``,
@@ -81,7 +81,11 @@ CONTROLLER_SCHEMA: dict[str, Any] = {
         "e": {**_NUM_OR_NULL, "description": "theta - r [rad]"},
         "theta_hat": {**_NUM, "description": "estimated angle [rad]"},
         "omega_hat": {**_NUM, "description": "estimated speed [rad/s]"},
-        "disturbance": {**_NUM, "description": "estimated load torque [N m]"},
+        "disturbance": {
+            **_NUM,
+            "description": "the observer's disturbance estimate d, an acceleration [rad/s^2] "
+            "(gravity and load lumped, docs/design.md 3.1)",
+        },
         "u": {**_NUM, "description": "net torque command [N m]"},
         "tau1": {**_NUM, "description": "drive 1 torque [N m]"},
         "tau2": {**_NUM, "description": "drive 2 torque [N m]"},
