@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
             "engine": "dadhil",
             "compression": "zstd",
             "compression_level": mcaplog.DEFAULT_COMPRESSION_LEVEL,
-            "message_index": True,
+            "message_index": False,
         },
         "engines": {
             k: {"fps": round(v[0]), "bytes": v[1], "bytes_per_frame": round(v[1] / n, 2)}

@@ -325,7 +325,7 @@ def test_json_metadata_and_attachments(tmp_path: Path) -> None:
 def test_summary_indexes_and_crcs(tmp_path: Path, codec: Codec) -> None:
     frames = bus_frames(codec, 3000)
     path = tmp_path / "x.mcap"
-    write(path, frames, chunk_size=16 * 1024, flush_interval_s=0)
+    write(path, frames, chunk_size=16 * 1024, flush_interval_s=0, message_index=True)
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics is not None
@@ -355,6 +355,26 @@ def test_message_index_off_and_lz4(tmp_path: Path, codec: Codec) -> None:
         not c.message_index_offsets and c.compression == "lz4" for c in summary.chunk_indexes
     )
     assert len([1 for _ in independent(path)]) == len(frames)
+
+
+def test_by_default_no_message_index_and_a_topic_query_still_finds_its_messages(
+    tmp_path: Path, codec: Codec
+) -> None:
+    """The default writes chunk indexes without message indexes (half the file); the
+    ``mcap`` reader then reads the chunks to answer a topic query."""
+    frames = bus_frames(codec, 3000)
+    path = tmp_path / "x.mcap"
+    write(path, frames, chunk_size=16 * 1024, flush_interval_s=0)
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None and len(summary.chunk_indexes) > 3
+        assert not any(c.message_index_offsets for c in summary.chunk_indexes)
+        enc = [m for _, _, m in reader.iter_messages(topics=["/can/bench0/ENC_POS"])]
+    want = [m for m in frames if m.arbitration_id == codec.frame_id("ENC_POS")]
+    assert len(want) > 100  # or this test checks nothing
+    assert len(enc) == len(want)
+    assert [m.log_time for m in enc] == [exact_ns(m.timestamp) for m in want]
 
 
 # --------------------------------------------------------------------------- crash safety
@@ -394,7 +414,7 @@ def test_the_reader_reads_a_cut_file_to_its_last_chunk(
 ) -> None:
     path = tmp_path / "x.mcap"
     frames = bus_frames(codec, 2000)
-    write(path, frames, chunk_size=8 * 1024, flush_interval_s=0, decode=False)
+    write(path, frames, chunk_size=8 * 1024, flush_interval_s=0, decode=False, message_index=True)
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib
 import logging
 import os
 import sys
@@ -37,8 +38,6 @@ from dadhil.app.recording import (
     open_recorder,
     record_options,
 )
-from dadhil.app.logreport import add_report_command
-from dadhil.app.rerun import add_rerun_command
 from dadhil.bus.shell import (
     EXIT_FAULT,
     EXIT_USAGE,
@@ -408,7 +407,29 @@ def cmd_hil(args: argparse.Namespace) -> int:
     return _finish(args, title, summary.to_dict())
 
 
-def build_parser() -> argparse.ArgumentParser:
+# Commands whose modules import the control design and matplotlib (two seconds here):
+# their parsers are built only when they are the command run.
+_HEAVY_COMMANDS = {
+    "replay": (
+        "dadhil.app.replay",
+        "add_replay_command",
+        "send an MCAP bus log onto a CAN bus with its recorded timing",
+    ),
+    "rerun": (
+        "dadhil.app.rerun",
+        "add_rerun_command",
+        "re-run the controller offline on a recorded run and compare its torques",
+    ),
+    "report": (
+        "dadhil.app.logreport",
+        "add_report_command",
+        "figures and a summary of a recorded run",
+    ),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``dadhil`` parser; ``command``: the sub-command about to run (None: all of them)."""
     parser = OneLineParser(
         prog="dadhil",
         description="dadhil: hardware-in-the-loop bridge over CAN for a drive-anti-drive "
@@ -507,9 +528,12 @@ def build_parser() -> argparse.ArgumentParser:
     mon.set_defaults(func=cmd_monitor)
 
     add_log_commands(sub)
-    add_rerun_command(sub)
-    add_report_command(sub)
     add_record_command(sub)
+    for name, (module, adder, helptext) in _HEAVY_COMMANDS.items():
+        if command in (None, name):
+            getattr(importlib.import_module(module), adder)(sub)
+        else:  # listed in --help; its module (and its imports) load only when it runs
+            sub.add_parser(name, help=helptext, add_help=False)
 
     sub.add_parser(
         "emulate", help="the firmware emulator (python -m firmware_sim); see dadhil emulate -h"
@@ -537,7 +561,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from firmware_sim.__main__ import main as emulator_main
 
         return int(emulator_main(args_list[1:], prog="dadhil emulate"))
-    parser = build_parser()
+    parser = build_parser(args_list[0] if args_list else "")
     args = parser.parse_args(args_list)
     _configure_logging(quiet=getattr(args, "quiet", False))
     func: Callable[[argparse.Namespace], int] = args.func

@@ -74,9 +74,12 @@ Limits
     JSON record with NaN are refused with :class:`McapLogError`. The writer
     takes frames from several threads (a :class:`can.Notifier` on several
     buses; one lock, also taken by its timer); a reader is for one thread.
-    Message indexes cost 16 uncompressed bytes per message; they are on
-    by default because Foxglove's indexed reader refuses a chunk without them
-    (``message_index=False`` writes smaller files for other readers).
+    Message indexes cost 16 uncompressed bytes per message, more than a
+    compressed frame (about 17 bytes), so they are off by default: the chunk
+    indexes stay (with their time ranges), and readers read a chunk to find a
+    topic's messages (the ``mcap`` package from 1.6, Foxglove's ``@mcap/core``
+    since 2025, the Go and Rust readers). ``message_index=True`` writes them,
+    for faster topic queries in long files.
 """
 
 from __future__ import annotations
@@ -168,8 +171,9 @@ log = logging.getLogger(__name__)
 MAGIC = b"\x89MCAP0\r\n"
 DEFAULT_CHUNK_SIZE = 1024 * 1024
 """Uncompressed bytes after which a chunk is finished (the timer finishes it earlier)."""
-DEFAULT_COMPRESSION_LEVEL = 3
-"""zstd level: the speed and size measured by ``tools/bench_record.py``."""
+DEFAULT_COMPRESSION_LEVEL = 6
+"""zstd level: the speed and size measured by ``tools/bench_record.py`` (3: 5 % larger
+files, 20 % faster; 9: 8 % smaller, 15 % slower)."""
 DEFAULT_FLUSH_INTERVAL_S = 0.05
 """A chunk is finished at most this long after it started (half the 100 ms loss budget)."""
 MAX_RECORD_BYTES = 1 << 30
@@ -745,7 +749,9 @@ class McapWriter(BinaryIOMessageWriter):
         flush_interval_s: period of the timer that finishes the open chunk: a frame is
             in the file at most this long after it was written (default 50 ms; 0: no
             timer, chunks end at ``chunk_size`` and :meth:`flush` only).
-        message_index: write message indexes (default True; Foxglove needs them).
+        message_index: write message indexes (default False: 16 uncompressed bytes per
+            frame, more than the compressed frame itself; readers find a topic's
+            messages by reading the chunks instead).
 
     Every option can be given to ``python -m can.logger`` as ``--name=value``.
     Raises :class:`McapLogError` for an unknown or invalid option and
@@ -763,7 +769,7 @@ class McapWriter(BinaryIOMessageWriter):
         compression_level: int = DEFAULT_COMPRESSION_LEVEL,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
-        message_index: bool = True,
+        message_index: bool = False,
         **kwargs: Any,
     ) -> None:
         if kwargs:
@@ -1340,3 +1346,37 @@ class McapReader(BinaryIOMessageReader):
     def __iter__(self) -> Iterator[can.Message]:
         for _, msg in self.frames():
             yield msg
+
+
+def frame_cdr_packer(channel: object, tx: bool) -> Callable[[int, can.Message], bytes]:
+    """``pack(ns, msg)``: the ``can_msgs/msg/Frame`` CDR payload of a classic frame, alone.
+
+    The bytes :func:`frame_record_packer` puts after the MCAP record head, for a
+    frame on ``channel`` (``tx``: this host sent it), stamped ``ns``: for a live
+    sink (:mod:`dadhil.node.live`) that sends the payload without the record.
+    Like that packer it checks nothing: ``ns`` must be in 1970..2038 (ROS
+    ``int32`` seconds, else :class:`struct.error`) and ``msg`` a classic frame
+    (more than 8 data bytes are cut to 8 by ``8s``): the caller checks.
+    """
+    frame_id = _frame_id(channel, tx)
+    n = len(frame_id) + 1
+    s = struct.Struct(f"<4siII{n}s{-n % 4}xI???B8s")
+    pack = s.pack
+
+    def pack_cdr(ns: int, msg: can.Message) -> bytes:
+        sec, nsec = divmod(ns, _NS)
+        return pack(
+            _CDR_LE,
+            sec,
+            nsec,
+            n,
+            frame_id,
+            msg.arbitration_id,
+            msg.is_remote_frame,
+            msg.is_extended_id,
+            msg.is_error_frame,
+            msg.dlc,
+            msg.data,
+        )
+
+    return pack_cdr
