@@ -223,3 +223,41 @@ def _find(tree: object, key: str) -> float:
             with contextlib.suppress(KeyError):
                 return _find(value, key)
     raise KeyError(key)
+
+
+def test_kill_9_of_the_controller_leaves_a_complete_recording(tmp_path: Path) -> None:
+    """The recorder is its own process: when the controller's dies (``kill -9``), it is told
+    (PR_SET_PDEATHSIG), writes what it has and ends the file with its summary."""
+    import signal
+    import time
+
+    from mcap.reader import make_reader
+
+    out = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [*DADHIL, "hil", "--quiet", "--duration", "30", "--record", str(out)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
+            time.sleep(0.1)
+        assert out.exists() and out.stat().st_size >= 200_000, "the run never got going"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    deadline = time.monotonic() + 30
+    summary = None
+    while summary is None and time.monotonic() < deadline:
+        time.sleep(0.2)
+        with out.open("rb") as f, contextlib.suppress(Exception):
+            summary = make_reader(f).get_summary()
+    assert summary is not None, "the recording was not finished after the kill"
+    assert summary.statistics is not None
+    counts = {
+        summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()
+    }
+    assert counts[CONTROLLER_TOPIC] > 500

@@ -139,34 +139,41 @@ def run_metadata(scenario: Scenario, argv: Sequence[str], channel: object) -> di
 def open_recorder(
     opts: RecordOptions, scenario: Scenario, channel: str | None
 ) -> LoopRecorder | None:
-    """The recorder of one run, its file started (metadata, attachments), or None."""
+    """The recorder of one run (its sinks are built in its own process), or None."""
     if not opts.wanted:
         return None
-    sinks: list[Sink] = []
-    try:
-        if opts.path is not None:
-            from dadhil.bus.mcaplog import McapWriter
+    metadata = run_metadata(scenario, opts.argv, channel)
+    scenario_toml = dump_scenario(scenario).encode()
+    live_at = host_port(opts.foxglove) if opts.foxglove is not None else None
 
-            writer = McapWriter(opts.path)
-            writer.write_metadata(METADATA_NAME, run_metadata(scenario, opts.argv, channel))
-            writer.attach(SCENARIO_ATTACHMENT, "application/toml", dump_scenario(scenario).encode())
-            sinks.append(McapSink(writer))
-        if opts.foxglove is not None:
-            from dadhil.node.live import FoxgloveSink
+    def make_sinks() -> list[Sink]:
+        sinks: list[Sink] = []
+        try:
+            if opts.path is not None:
+                from dadhil.bus.mcaplog import McapWriter
 
-            host, port = host_port(opts.foxglove)
-            live = FoxgloveSink(host, port, channel_name=channel)
-            print(
-                f"dadhil: Foxglove live view on ws://{host}:{live.port} "
-                "(Foxglove app: Open connection, Foxglove WebSocket)",
-                file=sys.stderr,
-            )
-            sinks.append(live)
-    except BaseException:
-        for sink in sinks:
-            sink.close()
-        raise
-    return LoopRecorder(sinks, channel)
+                writer = McapWriter(opts.path)
+                writer.write_metadata(METADATA_NAME, metadata)
+                writer.attach(SCENARIO_ATTACHMENT, "application/toml", scenario_toml)
+                sinks.append(McapSink(writer))
+            if live_at is not None:
+                from dadhil.node.live import FoxgloveSink
+
+                live = FoxgloveSink(live_at[0], live_at[1], channel_name=channel)
+                print(
+                    f"dadhil: Foxglove live view on ws://{live_at[0]}:{live.port} "
+                    "(Foxglove app: Open connection, Foxglove WebSocket)",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                sinks.append(live)
+        except BaseException:
+            for sink in sinks:
+                sink.close()
+            raise
+        return sinks
+
+    return LoopRecorder(make_sinks, channel)
 
 
 # ------------------------------------------------------------------ dadhil record

@@ -25,6 +25,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import mmap
 import sys
 import time
 from collections.abc import Callable
@@ -137,13 +138,33 @@ class CycleLog:
     r: np.ndarray = field(init=False)
     theta_hat: np.ndarray = field(init=False)
     speed: np.ndarray = field(init=False)
+    filled: np.ndarray = field(init=False)  # [n], for a reader in another process
     n: int = 0
+    _shared: mmap.mmap | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         for name in _CYCLE_FLOATS:
             setattr(self, name, np.zeros(self.capacity))
         self.counts = np.zeros(self.capacity, dtype=np.int64)
         self.k = np.zeros(self.capacity, dtype=np.int64)
+        self.filled = np.zeros(1, dtype=np.int64)
+
+    def share(self) -> None:
+        """Move every array into one shared anonymous mapping (before a ``fork``), values kept.
+
+        A forked child then sees each record the moment the loop writes it
+        (:mod:`dadhil.node.recorder`); ``filled[0]`` says how many are complete.
+        """
+        names = (*_CYCLE_FLOATS, "counts", "k", "filled")
+        sizes = [getattr(self, name).nbytes for name in names]
+        self._shared = mmap.mmap(-1, max(1, sum(sizes)))
+        offset = 0
+        for name, size in zip(names, sizes, strict=True):
+            old = getattr(self, name)
+            new = np.frombuffer(self._shared, dtype=old.dtype, count=old.size, offset=offset)
+            new[:] = old
+            setattr(self, name, new)
+            offset += size
 
     def full(self) -> bool:
         return self.n >= self.capacity
@@ -389,6 +410,7 @@ class ControlLoop:
                             lg.speed[i],
                         ) = cycle
                         lg.n = i + 1
+                        lg.filled[0] = i + 1
                     if self.telemetry is not None and cycle.k % self._telemetry_cycles == 0:
                         self._telemetry(out)
             for frame in out.frames:

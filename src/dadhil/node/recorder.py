@@ -1,4 +1,4 @@
-"""The controller's recording: what its loop saw and did, written by a thread of its own.
+"""The controller's recording: what its loop saw and did, written by a process of its own.
 
 What it is for
     ``dadhil run/hil --record FILE.mcap`` (and ``--foxglove``): the frames the
@@ -6,16 +6,28 @@ What it is for
     in an MCAP file (:class:`~dadhil.bus.mcaplog.McapWriter`'s channels) and,
     live, to any other :class:`Sink`. The loop never waits on disk.
 
-How the loop hands things over
-    The loop thread only appends references: each frame it received (the
-    python-can message itself) and each command it sent (its ID, bytes and wall
-    time) go into a bounded queue (a :class:`collections.deque`, whose append is
-    atomic: no lock); a frame that finds it full is counted in
-    :attr:`RecorderStats.dropped_frames`, never lost silently. The cycles are
-    already in the loop's preallocated :class:`~dadhil.node.loop.CycleLog`,
-    which the thread reads behind the loop (up to its ``n``), so no cycle
-    record is ever dropped. Every ``interval_s`` the thread takes what is new
-    and writes it to every sink.
+Why a process, and how the loop hands things over
+    A recorder *thread* in the controller's process was measured first
+    (``tools/bench_hil.py``, 1 kHz): it doubled the latency p99 (360 to 760 us)
+    and missed 1.6 % of the cycles, because a loop thread waking from ``recv``
+    waits for the interpreter lock while the recorder encodes. So the writing
+    happens in a child process (forked at :meth:`LoopRecorder.start`, sinks
+    built there), and the loop only writes into shared memory:
+
+    * each frame it received or sent goes into a ring of fixed 32-byte slots
+      (one ``struct.pack_into``, about 1 us, no lock, no system call); a
+      recorder that falls a whole ring behind finds overwritten slots and
+      counts them in :attr:`RecorderStats.dropped_frames`, never silently;
+    * the cycles are already in the loop's preallocated
+      :class:`~dadhil.node.loop.CycleLog`, whose arrays move into shared
+      memory at the start; the child reads them behind the loop (its
+      ``filled`` counter), so no cycle record is ever dropped;
+    * the phase changes (a few per run) go through a non-blocking pipe.
+
+    Every ``interval_s`` the child takes what is new and writes it to every
+    sink. It ignores SIGINT (the loop handles Ctrl-C and then stops it), ends
+    its file cleanly on SIGTERM and when the controller's process dies
+    (``PR_SET_PDEATHSIG``).
 
 Channels written (besides the bus channels of the MCAP writer)
     ``/dadhil/controller`` (JSON, schema ``dadhil.ControllerCycle``, at the
@@ -25,31 +37,36 @@ Channels written (besides the bus channels of the MCAP writer)
     controller's estimates), ``disturbance`` (the observer's d, rad/s^2), ``u``,
     ``tau1``, ``tau2`` (N m), ``latency_us`` (frame read to both commands sent),
     ``phase`` (the phase the cycle ran in: RUNNING; the node's phase changes are
-    the other topic). ``/dadhil/events`` (``dadhil.PhaseChange``): ``old``, ``new``,
-    ``cause`` (the SAFE cause's detail, else null).
+    the other topic). ``/dadhil/events`` (``dadhil.PhaseChange``): ``old``,
+    ``new``, ``cause`` (the SAFE cause's detail, else null).
 
-The GIL
-    While this thread runs Python code, the loop thread waking from ``recv``
-    waits for the interpreter lock up to the switch interval (5 ms by default):
-    :meth:`LoopRecorder.start` sets it to :data:`SWITCH_INTERVAL_S` for the run
-    (and restores it), so a wake-up waits at most that long.
+Limits
+    Linux (``fork``, ``prctl``). The child inherits the parent's open files
+    (the bus socket among them) until it exits at the end of the run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
-import sys
+import mmap
+import multiprocessing
+import os
+import select
+import signal
+import struct
 import threading
 import time
-from collections import deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import can
 
+from dadhil.bus.shell import die_with_parent
+from dadhil.errors import DadhilError
 from dadhil.protocol.encoder import counts_to_rad
 
 if TYPE_CHECKING:
@@ -62,8 +79,7 @@ log = logging.getLogger("dadhil.node")
 CONTROLLER_TOPIC = "/dadhil/controller"
 SUPERVISOR_METADATA = "dadhil.supervisor"  # the SupervisorOptions of the run, as JSON
 EVENTS_TOPIC = "/dadhil/events"
-SWITCH_INTERVAL_S = 2e-4
-DEFAULT_QUEUE = 1 << 16  # frames: 20 s of a 1 kHz run's traffic
+DEFAULT_QUEUE = 1 << 16  # ring slots: 20 s of a 1 kHz run's traffic
 DEFAULT_INTERVAL_S = 0.02
 
 _NUM = {"type": "number"}
@@ -107,7 +123,7 @@ EVENTS_SCHEMA: dict[str, Any] = {
 
 
 class Sink(Protocol):
-    """Where the recorder writes (an MCAP file, a live server); called from its thread only."""
+    """Where the recorder writes (an MCAP file, a live server); used in its process only."""
 
     def frame(self, msg: can.Message) -> None: ...
 
@@ -152,161 +168,318 @@ class RecorderStats:
         }
 
 
+class RecorderError(DadhilError):
+    """The recorder could not start (its file, its live server): before the run."""
+
+
+SinkFactory = Callable[[], Sequence[Sink]]
+
+# One frame in the ring: sequence number, timestamp, ID, flags, DLC, 8 data bytes.
+_SLOT = struct.Struct("<QdIBB8s2x")
+_HEAD = struct.Struct("<Q")
+_RING_HEADER = 64
+_RX, _EXT, _ERR, _RTR = 1, 2, 4, 8
+_KEEP_CLEAR = 64  # slots behind the writer the reader never reads (they may be rewritten)
+START_TIMEOUT_S = 30.0
+
+
 class LoopRecorder:
-    """Records one controller run into ``sinks`` from a background thread.
+    """Records one controller run from a child process into the sinks ``make_sinks`` builds.
 
     The loop calls :meth:`received`, :meth:`sent` and :meth:`changed` (cheap,
-    never blocking) and :meth:`start` / :meth:`stop` around the run.
+    never blocking, never raising) and :meth:`start` / :meth:`stop` around
+    the run. ``make_sinks`` runs in the child.
     """
 
     def __init__(
         self,
-        sinks: Sequence[Sink],
+        make_sinks: SinkFactory,
         channel: str | int | None,
         *,
         queue_size: int = DEFAULT_QUEUE,
         interval_s: float = DEFAULT_INTERVAL_S,
     ) -> None:
-        if queue_size < 1:
-            raise ValueError(f"queue_size must be at least 1, not {queue_size}")
-        self.sinks = list(sinks)
+        if queue_size < 2 * _KEEP_CLEAR:
+            raise ValueError(f"queue_size must be at least {2 * _KEEP_CLEAR}, not {queue_size}")
+        self.make_sinks = make_sinks
         self.channel = channel
         self.queue_size = queue_size
         self.interval_s = interval_s
-        self._queue: deque[Any] = deque()
-        self.dropped = 0
-        self._frames = 0
-        self._cycles = 0
-        self._events = 0
-        self._error: str | None = None
-        self._done = 0  # cycles of the log written
-        self._log: CycleLog | None = None
-        self._sup: Supervisor | None = None
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._switch = sys.getswitchinterval()
+        self.live_port: int | None = None  # the live server's port, once started
+        self._ring = mmap.mmap(-1, _RING_HEADER + queue_size * _SLOT.size)
+        self._head = 0
+        self._events_r, self._events_w = os.pipe()
+        os.set_blocking(self._events_w, False)
+        self._result_r, self._result_w = os.pipe()
+        self._child: Any = None
+        self._lost_events = 0
+        self._stats: RecorderStats | None = None
 
     # ------------------------------------------------------------ loop thread
 
     def received(self, msg: can.Message) -> None:
-        q = self._queue
-        if len(q) < self.queue_size:
-            q.append(msg)
-        else:
-            self.dropped += 1
+        h = self._head
+        flags = _RX
+        if msg.is_extended_id:
+            flags |= _EXT
+        if msg.is_error_frame:
+            flags |= _ERR
+        if msg.is_remote_frame:
+            flags |= _RTR
+        _SLOT.pack_into(
+            self._ring,
+            _RING_HEADER + (h % self.queue_size) * _SLOT.size,
+            h,
+            msg.timestamp,
+            msg.arbitration_id,
+            flags,
+            msg.dlc,
+            bytes(msg.data[:8]),
+        )
+        self._head = h + 1
+        _HEAD.pack_into(self._ring, 0, h + 1)
 
     def sent(self, wall: float, frame_id: int, data: bytes) -> None:
-        q = self._queue
-        if len(q) < self.queue_size:
-            q.append((wall, frame_id, data))
-        else:
-            self.dropped += 1
+        h = self._head
+        _SLOT.pack_into(
+            self._ring,
+            _RING_HEADER + (h % self.queue_size) * _SLOT.size,
+            h,
+            wall,
+            frame_id,
+            0,
+            len(data),
+            data[:8],
+        )
+        self._head = h + 1
+        _HEAD.pack_into(self._ring, 0, h + 1)
 
     def changed(self, changes: Sequence[PhaseChange], cause: str | None) -> None:
-        """Phase changes; ``cause`` goes with a change to SAFE (kept even when the
-        frame queue is full: there are few)."""
+        """Phase changes; ``cause`` goes with a change to SAFE."""
         wall = time.time()
         for c in changes:
             why = cause if c.new.value == "SAFE" else None
-            self._queue.append(("event", wall, c.old.value, c.new.value, why))
+            line = json.dumps({"wall": wall, "old": c.old.value, "new": c.new.value, "cause": why})
+            self._write_event(line)
+
+    def _write_event(self, line: str) -> None:
+        try:
+            os.write(self._events_w, line.encode() + b"\n")
+        except OSError:  # a full pipe (the child stuck) or a dead child: counted, not fatal
+            self._lost_events += 1
+
+    # ------------------------------------------------------------ start, stop
 
     def start(self, cycle_log: CycleLog, supervisor: Supervisor) -> None:
-        """Begin: the supervisor's rules go into the MCAP file (``dadhil rerun`` needs them)."""
-        self._log = cycle_log
-        self._sup = supervisor
+        """Move the cycle log into shared memory and fork the recording process.
+
+        Raises:
+            RecorderError: the child could not build its sinks (the file, the
+                server's port), before anything was sent.
+        """
+        cycle_log.share()
         options = json.dumps(dataclasses.asdict(supervisor.options))
-        for sink in self.sinks:
-            if isinstance(sink, McapSink):
-                sink.writer.write_metadata(SUPERVISOR_METADATA, {"options": options})
-        self._switch = sys.getswitchinterval()
-        sys.setswitchinterval(min(self._switch, SWITCH_INTERVAL_S))
-        self._thread = threading.Thread(target=self._run, name="dadhil-recorder", daemon=True)
-        self._thread.start()
+        period = supervisor.period
+        cpr = supervisor.scenario.encoder.counts_per_rev
+        ctx = multiprocessing.get_context("fork")
+        self._child = ctx.Process(
+            target=self._child_main,
+            args=(cycle_log, options, period, cpr),
+            name="dadhil-recorder",
+            daemon=True,
+        )
+        self._child.start()
+        os.close(self._result_w)
+        os.close(self._events_r)
+        reply = self._read_result(START_TIMEOUT_S)
+        if reply is None or "error" in reply:
+            self._child.join(5)
+            why = "it did not start" if reply is None else reply["error"]
+            raise RecorderError(f"recording: {why}")
+        self.live_port = reply.get("live_port")
 
     def stop(self) -> RecorderStats:
-        """Write what is left, close the sinks; the stats (idempotent)."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
-            sys.setswitchinterval(self._switch)
-        self._drain()
-        for sink in self.sinks:
-            try:
-                sink.close()
-            except Exception as exc:  # the run's results are kept; the file says what it has
-                self._fail(exc)
-        self.sinks = []
-        return self.stats
+        """Tell the child to write what is left and close its sinks; the stats (idempotent)."""
+        if self._stats is not None:
+            return self._stats
+        if self._child is None:
+            self._stats = RecorderStats(0, 0, 0, 0, "the recorder never started")
+            return self._stats
+        os.set_blocking(self._events_w, True)
+        with contextlib.suppress(OSError):
+            os.write(self._events_w, b'{"stop": true}\n')
+        reply = self._read_result(120.0)
+        self._child.join(10)
+        if self._child.is_alive():
+            self._child.kill()
+        os.close(self._events_w)
+        os.close(self._result_r)
+        if reply is None:
+            code = self._child.exitcode
+            self._stats = RecorderStats(0, 0, 0, 0, f"the recorder process ended ({code})")
+        else:
+            error = reply.get("error")
+            if self._lost_events:
+                error = (error or "") + f"{self._lost_events} phase changes not handed over"
+            self._stats = RecorderStats(
+                reply["frames"], reply["cycles"], reply["events"], reply["dropped"], error
+            )
+        return self._stats
 
-    @property
-    def stats(self) -> RecorderStats:
-        return RecorderStats(self._frames, self._cycles, self._events, self.dropped, self._error)
-
-    # --------------------------------------------------------- its own thread
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.interval_s):
-            self._drain()
-
-    def _fail(self, exc: BaseException) -> None:
-        if self._error is None:
-            self._error = f"{type(exc).__name__}: {exc}"
-            log.error("recording failed, the run goes on without it: %s", self._error)
-
-    def _drain(self) -> None:
-        if not self.sinks:
-            return
+    def _read_result(self, timeout: float) -> dict[str, Any] | None:
+        ready, _, _ = select.select([self._result_r], [], [], timeout)
+        if not ready:
+            return None
+        data = b""
+        while not data.endswith(b"\n"):
+            chunk = os.read(self._result_r, 65536)
+            if not chunk:
+                break
+            data += chunk
         try:
-            self._write_frames()
-            self._write_cycles()
+            reply: dict[str, Any] = json.loads(data.splitlines()[0]) if data else {}
+        except ValueError:
+            return None
+        return reply or None
+
+    # -------------------------------------------------------------- the child
+
+    def _child_main(self, lg: CycleLog, options: str, period: float, cpr: int) -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the loop's to handle
+        stop = threading.Event()
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        die_with_parent()
+        os.close(self._events_w)
+        os.close(self._result_r)
+        writer = _ChildWriter(self, lg, period, cpr)
+        try:
+            sinks = list(self.make_sinks())
+        except Exception as exc:
+            self._reply({"error": f"{type(exc).__name__}: {exc}" if not str(exc) else str(exc)})
+            return
+        writer.sinks = sinks
+        live = next((getattr(s, "port", None) for s in sinks if hasattr(s, "port")), None)
+        for sink in sinks:
+            if isinstance(sink, McapSink):
+                sink.writer.write_metadata(SUPERVISOR_METADATA, {"options": options})
+        self._reply({"ready": True, "live_port": live})
+        events = os.fdopen(self._events_r, "rb", buffering=0)
+        os.set_blocking(self._events_r, False)
+        pending = b""
+        done = False
+        while not done:
+            ready, _, _ = select.select([events], [], [], self.interval_s)
+            if ready:
+                try:
+                    chunk = os.read(self._events_r, 65536)
+                except BlockingIOError:
+                    chunk = b""
+                if not chunk:
+                    done = True  # the loop's end of the pipe closed: it is gone
+                pending += chunk
+                *lines, pending = pending.split(b"\n")
+                for line in lines:
+                    item = json.loads(line)
+                    if item.get("stop"):
+                        done = True
+                    else:
+                        writer.event(item)
+            if stop.is_set():
+                done = True
+            writer.drain()
+        writer.drain()
+        writer.close()
+        self._reply(writer.result())
+
+    def _reply(self, payload: dict[str, Any]) -> None:
+        with contextlib.suppress(OSError):
+            os.write(self._result_w, json.dumps(payload).encode() + b"\n")
+
+
+class _ChildWriter:
+    """The child's side: reads the ring, the cycle log and the events, writes the sinks."""
+
+    def __init__(self, rec: LoopRecorder, lg: CycleLog, period: float, cpr: int) -> None:
+        self.rec = rec
+        self.lg = lg
+        self.period = period
+        self.cpr = cpr
+        self.sinks: list[Sink] = []
+        self.tail = 0
+        self.frames = 0
+        self.dropped = 0
+        self.cycles = 0
+        self.events = 0
+        self.error: str | None = None
+        self._ring = rec._ring
+        self._size = rec.queue_size
+
+    def fail(self, exc: BaseException) -> None:
+        if self.error is None:
+            self.error = f"{type(exc).__name__}: {exc}"
+            log.error("recording failed, the run goes on without it: %s", self.error)
+        self.sinks = []
+
+    def event(self, item: dict[str, Any]) -> None:
+        record = {"old": item["old"], "new": item["new"], "cause": item.get("cause")}
+        try:
+            for sink in self.sinks:
+                sink.json(EVENTS_TOPIC, EVENTS_SCHEMA, record, int(item["wall"] * 1e9))
+        except Exception as exc:
+            self.fail(exc)
+        self.events += 1
+
+    def drain(self) -> None:
+        try:
+            self._frames()
+            self._cycles()
         except Exception as exc:  # a full disk, a closed socket: never the loop's problem
-            self._fail(exc)
-            self.sinks = []
+            self.fail(exc)
 
-    def _write_frames(self) -> None:
-        q = self._queue
-        channel = self.channel
+    def _frames(self) -> None:
+        ring, size, slot = self._ring, self._size, _SLOT
+        (head,) = _HEAD.unpack_from(ring, 0)
+        oldest = head - size + _KEEP_CLEAR
+        if self.tail < oldest:
+            self.dropped += oldest - self.tail
+            self.tail = oldest
+        channel = self.rec.channel
         sinks = self.sinks
-        for _ in range(len(q)):
-            item = q.popleft()
-            if isinstance(item, can.Message):
-                for sink in sinks:
-                    sink.frame(item)
-                self._frames += 1
-            elif item[0] == "event":
-                _, wall, old, new, cause = item
-                record = {"old": old, "new": new, "cause": cause}
-                for sink in sinks:
-                    sink.json(EVENTS_TOPIC, EVENTS_SCHEMA, record, int(wall * 1e9))
-                self._events += 1
-            else:
-                wall, frame_id, data = item
-                msg = can.Message(
-                    timestamp=wall,
-                    arbitration_id=frame_id,
-                    is_extended_id=False,
-                    data=data,
-                    is_rx=False,
-                    channel=channel,
-                )
-                for sink in sinks:
-                    sink.frame(msg)
-                self._frames += 1
+        if not sinks:  # failed earlier (reported): nothing more is written
+            self.tail = head
+            return
+        for seq in range(self.tail, head):
+            self.tail = seq + 1
+            got, ts, ident, flags, dlc, data = slot.unpack_from(
+                ring, _RING_HEADER + (seq % size) * slot.size
+            )
+            if got != seq:  # rewritten while we read: the writer lapped us
+                self.dropped += 1
+                continue
+            msg = can.Message(
+                timestamp=ts,
+                arbitration_id=ident,
+                is_extended_id=bool(flags & _EXT),
+                is_error_frame=bool(flags & _ERR),
+                is_remote_frame=bool(flags & _RTR),
+                is_rx=bool(flags & _RX),
+                dlc=dlc,
+                data=data[:dlc],
+                channel=channel,
+            )
+            for sink in sinks:
+                sink.frame(msg)
+            self.frames += 1
 
-    def _write_cycles(self) -> None:
-        lg, sup = self._log, self._sup
-        if lg is None or sup is None:
-            return
-        end = lg.n
-        if end <= self._done:
-            return
+    def _cycles(self) -> None:
         from dadhil.node.supervisor import NO_READING
 
-        period = sup.period
-        cpr = sup.scenario.encoder.counts_per_rev
-        sinks = self.sinks
-        for i in range(self._done, end):
+        lg = self.lg
+        end = int(lg.filled[0])
+        if end <= self.cycles or not self.sinks:
+            return
+        period, cpr, sinks = self.period, self.cpr, self.sinks
+        for i in range(self.cycles, end):
             counts = int(lg.counts[i])
             r = float(lg.r[i])
             theta = None if counts == NO_READING else counts_to_rad(counts, cpr)
@@ -330,5 +503,20 @@ class LoopRecorder:
             ns = int(float(lg.done_wall[i]) * 1e9)
             for sink in sinks:
                 sink.json(CONTROLLER_TOPIC, CONTROLLER_SCHEMA, record, ns)
-        self._cycles += end - self._done
-        self._done = end
+            self.cycles = i + 1
+
+    def close(self) -> None:
+        for sink in self.sinks:
+            try:
+                sink.close()
+            except Exception as exc:  # the file says what it has (dadhil log recover)
+                self.fail(exc)
+
+    def result(self) -> dict[str, Any]:
+        return {
+            "frames": self.frames,
+            "cycles": self.cycles,
+            "events": self.events,
+            "dropped": self.dropped,
+            "error": self.error,
+        }
