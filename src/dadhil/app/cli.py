@@ -385,6 +385,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
     record = record_options(args)
     if (args.interface is None) != (args.channel is None):
         raise DadhilError("give both -i and -c, or neither (a private unixcan bus)")
+    if args.adapter and args.interface is not None:
+        raise DadhilError("--adapter puts an emulated adapter on the private bus: not with -i/-c")
     scenario = _run_scenario(args)
     # The whole fault plan, checked as the emulator will check it, before any process starts.
     plan_faults(scenario, args.fault or (), Codec.load().messages)
@@ -401,6 +403,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
         encoder_timeout_ms=args.encoder_timeout_ms,
         record=record,
+        adapter=args.adapter,
     )
     summary = run_hil(opts).summary
     title = f"dadhil hil: {summary.loop.scenario} ({summary.timing})"
@@ -512,6 +515,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                 "--fault", action="append", metavar="KIND:key=value,...",
                 help="inject a fault in the emulator (repeatable)",
             )  # fmt: skip
+            p.add_argument(
+                "--adapter",
+                choices=("slcan",),
+                help="slcan: the controller on python-can's slcan interface, through an "
+                "emulated USB-CAN adapter on a pseudo-terminal (private bus only)",
+            )
         p.set_defaults(func=cmd_run if name == "run" else cmd_hil)
 
     mon = sub.add_parser(

@@ -105,6 +105,7 @@ class HilOptions:
     emulator_args: tuple[str, ...] = ()
     encoder_timeout_ms: float | None = None
     record: RecordOptions = field(default_factory=RecordOptions)  # --record, --foxglove
+    adapter: str | None = None  # "slcan": the controller behind an emulated USB-CAN adapter
 
 
 @contextlib.contextmanager
@@ -136,6 +137,44 @@ def emulator_process(
     )
     try:
         yield child
+    finally:
+        _stop(child)
+        log_file.close()
+
+
+SLCAN_BITRATE = 1_000_000
+
+
+@contextlib.contextmanager
+def slcan_adapter_process(channel: str, env: dict[str, str], workdir: Path) -> Iterator[str]:
+    """An emulated USB-CAN (slcan) adapter bridging unixcan ``channel`` to a pseudo-terminal.
+
+    Yields the terminal's path once the adapter serves it; the adapter is always
+    stopped on exit. Its log is ``workdir/slcan.log``.
+    """
+    link = workdir / "ttyCAN"
+    log_file = (workdir / "slcan.log").open("wb")
+    cmd = [
+        sys.executable, "-m", "dadhil.bus.slcan_adapter", "-i", "unixcan", "-c", channel,
+        "--link", str(link), "-b", str(SLCAN_BITRATE),
+    ]  # fmt: skip
+    child = subprocess.Popen(
+        cmd,
+        env=env,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=log_file,
+        preexec_fn=die_with_parent,
+    )
+    try:
+        deadline = time.monotonic() + 60.0
+        while not link.exists():
+            if child.poll() is not None or time.monotonic() > deadline:
+                raise DadhilError(
+                    f"the slcan adapter did not start: {_tail(workdir / 'slcan.log')}"
+                )
+            time.sleep(0.02)
+        yield str(link)
     finally:
         _stop(child)
         log_file.close()
@@ -308,7 +347,15 @@ def run_hil(opts: HilOptions) -> HilResult:
                 )
             )
             recorder = open_recorder(opts.record, scenario, channel)
-            bus = open_bus(interface, channel, opts.bitrate, **bus_kwargs)
+            if opts.adapter == "slcan":
+                # The emulator stays on the private unixcan bus; the controller reaches it
+                # through python-can's stock slcan interface on the adapter's terminal.
+                tty = stack.enter_context(slcan_adapter_process(channel, env, work))
+                slcan_kwargs = {k: v for k, v in bus_kwargs.items() if k != "base_dir"}
+                slcan_kwargs.pop("busy_poll_us", None)
+                bus = open_bus("slcan", tty, SLCAN_BITRATE, sleep_after_open=0, **slcan_kwargs)
+            else:
+                bus = open_bus(interface, channel, opts.bitrate, **bus_kwargs)
             try:
                 loop = run_controller(
                     bus,
