@@ -281,12 +281,16 @@ def test_candump_logged_the_whole_exchange_with_valid_e2e(vm_run: Run) -> None:
 
 def test_the_controllers_recording_equals_what_candump_saw(vm_run: Run) -> None:
     """``dadhil run --record`` in the guest against ``candump -L vcan0``, read on the host
-    with the ``mcap`` package and mcap-ros2-support: the controller's frames (its four
-    received IDs and what it sent), in order, byte for byte, none missing or extra.
+    with the ``mcap`` package and mcap-ros2-support: the frames the controller received
+    (its four IDs) and the frames it sent, each in order, byte for byte, none missing
+    or extra.
 
-    The recording starts with the first frame the loop handled (what queued before
-    it listened is drained, not a cycle's input) and ends with its last send; the
-    bus log between those two frames, for the controller's IDs, is the recording.
+    Each direction is compared on its own: how a received frame interleaves with the
+    controller's own sends cannot be known inside the microseconds of a ``send`` (a
+    peer's frame that reaches the bus during our send syscall), so neither the file's
+    order nor the timestamps can promise that interleaving. The recording starts with
+    the first frame the loop handled (what queued before it listened is drained,
+    not a cycle's input) and ends with its last send.
     """
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
@@ -294,7 +298,8 @@ def test_the_controllers_recording_equals_what_candump_saw(vm_run: Run) -> None:
     path = vm_run.dir / "run.mcap"
     assert path.exists(), f"run.mcap not written; {vm_run.diagnostics()}"
     ros2 = DecoderFactory()
-    recorded: list[tuple[int, bytes]] = []
+    received: list[tuple[int, bytes]] = []
+    sent: list[tuple[int, bytes]] = []
     with path.open("rb") as f:
         for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
             if channel.message_encoding != "cdr":
@@ -302,23 +307,23 @@ def test_the_controllers_recording_equals_what_candump_saw(vm_run: Run) -> None:
             decode = ros2.decoder_for("cdr", schema)
             assert decode is not None
             frame = decode(message.data)
-            recorded.append((frame.id, bytes(frame.data)[: frame.dlc]))
+            item = (frame.id, bytes(frame.data)[: frame.dlc])
+            (sent if frame.header.frame_id.endswith(" tx") else received).append(item)
     sent_ids = {CODEC.frame_id(n) for n in ("DRV1_CMD", "DRV2_CMD", "CTRL_HEARTBEAT", "ESTOP")}
-    ours = CONTROLLER_IDS | sent_ids
-    bus = [f for f in vm_run.frames() if f[0] in ours and f != INJECTED]
-    assert len(recorded) > DURATION_S * RATE_HZ * 2  # or this test checks nothing
-    # Where the recording starts in the bus log: its first frames, matched in sequence.
-    head = recorded[:4]
-    starts = [i for i in range(len(bus)) if bus[i : i + len(head)] == head]
-    assert starts, f"the recording's first frames {head} are not in candump's log"
-    start = starts[0]
-    window = bus[start : start + len(recorded)]
-    mismatch = next(
-        (k for k, (a, b) in enumerate(zip(window, recorded, strict=False)) if a != b), None
-    )
-    assert mismatch is None, (
-        mismatch,
-        window[mismatch : mismatch + 3],
-        recorded[mismatch : mismatch + 3],
-    )
-    assert len(window) == len(recorded)
+    assert len(received) > DURATION_S * RATE_HZ  # or this test checks nothing
+    assert len(sent) > 2 * DURATION_S * RATE_HZ
+    bus = [f for f in vm_run.frames() if f != INJECTED]
+    for name, recorded, ids in (
+        ("received", received, CONTROLLER_IDS),
+        ("sent", sent, sent_ids),
+    ):
+        on_bus = [f for f in bus if f[0] in ids]
+        head = recorded[:4]
+        starts = [i for i in range(len(on_bus)) if on_bus[i : i + len(head)] == head]
+        assert starts, f"the recording's first {name} frames {head} are not in candump's log"
+        window = on_bus[starts[0] : starts[0] + len(recorded)]
+        mismatch = next(
+            (k for k, (a, b) in enumerate(zip(window, recorded, strict=False)) if a != b), None
+        )
+        assert mismatch is None, (name, mismatch, window[mismatch : mismatch + 3])
+        assert len(window) == len(recorded), name

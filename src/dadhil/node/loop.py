@@ -378,14 +378,17 @@ class ControlLoop:
                 m1, m2 = self._m1, self._m2
                 m1.data = bytearray(cmds[0].data)
                 m2.data = bytearray(cmds[1].data)
+                recorder = self.recorder
+                # A recorded frame is stamped just before its send (the bus order).
+                before = time.time() if recorder is not None else 0.0
                 send(m1, timeout)
                 # The instant before the second command bounds when the cycle's
                 # commands were out: a lockstep peer cannot answer before it.
                 wall = time.time()
                 send(m2, timeout)
-                if self.recorder is not None:
-                    self.recorder.sent(wall, m1.arbitration_id, cmds[0].data)
-                    self.recorder.sent(wall, m2.arbitration_id, cmds[1].data)
+                if recorder is not None:
+                    recorder.sent(before, m1.arbitration_id, cmds[0].data)
+                    recorder.sent(wall, m2.arbitration_id, cmds[1].data)
                 cycle = out.cycle
                 if cycle is not None:
                     # The cycle's record, inline (this is the loop's hot path).
@@ -417,9 +420,10 @@ class ControlLoop:
                 msg = can.Message(
                     arbitration_id=frame.frame_id, is_extended_id=False, data=frame.data
                 )
+                before = time.time()
                 send(msg, timeout)
                 if self.recorder is not None:
-                    self.recorder.sent(time.time(), frame.frame_id, frame.data)
+                    self.recorder.sent(before, frame.frame_id, frame.data)
         except can.CanError as exc:
             if sup.phase is Phase.SAFE:
                 log.warning("SAFE frames could not be sent: %s", exc)
