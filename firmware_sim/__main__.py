@@ -115,6 +115,16 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "(default: the scenario's bias for a dual drive, 0 for a single one)",
     )
     run.add_argument(
+        "--miswire-drive",
+        type=int,
+        choices=(1, 2),
+        action="append",
+        default=[],
+        metavar="N",
+        help="a faulty rig for `dadhil check`: drive N (1 or 2) is wired with the wrong sign, "
+        "the plant gets the opposite of the torque it applies (repeatable)",
+    )
+    run.add_argument(
         "--spin-us",
         type=number(0, 1e6, hi_open=True),
         default=150.0,
@@ -189,6 +199,7 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
             preload_nm=args.preload,
             spin_s=args.spin_us * 1e-6,
             wake_fd=wake_r,
+            miswired=tuple(args.miswire_drive),
         )
         if main_thread:
             restore = install_stop_handlers(emulator.stop)

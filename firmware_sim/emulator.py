@@ -101,6 +101,14 @@ Lockstep mode (exact, for tests and offline-equal runs)
     the boot); faults that suppress ENC_POS need a client that answers
     a missing frame after a timeout of its own.
 
+Faulty rigs (``miswired``)
+    A drive named in ``miswired`` (``--miswire-drive N``) is wired with the
+    wrong sign: the plant gets the opposite of the torque that drive applies,
+    as with swapped motor phases. The drive itself does not know: its status
+    reports its own torque and motor velocity in its own (wrong) sense. This
+    is for ``dadhil check``'s sign test; a rig with another backlash gap is a
+    scenario file with another ``plant.backlash_half_gap_rad``.
+
 Limits
     One process plays all three nodes; frames are sent in a fixed order (ENC_POS,
     DRV1_STATUS, DRV2_STATUS, then delayed ones) without arbitration. The
@@ -241,6 +249,7 @@ class Rig:
         lockstep: bool,
         release: str = "running",
         preload_nm: float | None = None,
+        miswired: tuple[int, ...] = (),
     ) -> None:
         if release not in RELEASE_MODES:
             raise ValueError(f"release must be one of {RELEASE_MODES}, not {release!r}")
@@ -258,6 +267,10 @@ class Rig:
         self.x = initial_state(plant, drive, self.preload_nm)
         self.j = 0
         self.release_mode = release
+        if any(k not in (1, 2) for k in miswired):
+            raise ValueError(f"miswired drives must be 1 or 2, not {miswired!r}")
+        # +1, or -1 for a drive wired with the wrong sign: the plant sees sign * output.
+        self.polarity = tuple(-1.0 if k in miswired else 1.0 for k in (1, 2))
         self.j_release: int | None = 0 if release == "start" else None
         self._release_asked = False
         # Gap crossings when the controller's run ended (its heartbeat left RUNNING):
@@ -461,7 +474,8 @@ class Rig:
         self._check_release()
         stepper = self.stepper
         if stepper is not None:
-            stepper.period(self.drives[0].output, self.drives[1].output, self.load)
+            pol1, pol2 = self.polarity
+            stepper.period(pol1 * self.drives[0].output, pol2 * self.drives[1].output, self.load)
             self._limits[0] |= int(self.x[S.LIMIT1])
             self._limits[1] |= int(self.x[S.LIMIT2])
         self.j += self.n_sub
@@ -505,7 +519,8 @@ class Rig:
         if n <= 0 or self.j_release is None:
             return
         x = self.x
-        advance(x, self.p, self.drives[0].output, self.drives[1].output, self.load, n)
+        pol1, pol2 = self.polarity
+        advance(x, self.p, pol1 * self.drives[0].output, pol2 * self.drives[1].output, self.load, n)
         self._limits[0] |= int(x[S.LIMIT1])
         self._limits[1] |= int(x[S.LIMIT2])
 
@@ -589,8 +604,10 @@ class Rig:
                     limited = torque != drive.output
                     omega = 0.0
                 else:
-                    torque = float(x[S.TAU1 if i == 0 else S.TAU2])
-                    omega = float(x[S.OMEGA_M1]) if i == 0 else -float(x[S.OMEGA_M2])
+                    # A miswired drive sees its own torque and rotor in its own sense.
+                    pol = self.polarity[i]
+                    torque = pol * float(x[S.TAU1 if i == 0 else S.TAU2])
+                    omega = pol * (float(x[S.OMEGA_M1]) if i == 0 else -float(x[S.OMEGA_M2]))
                 frame = self._transmit(
                     name,
                     s,
@@ -770,12 +787,18 @@ class Emulator:
         spin_s: float = 150e-6,
         send_timeout_s: float | None = None,
         wake_fd: int = -1,
+        miswired: tuple[int, ...] = (),
     ) -> None:
         if timing not in ("realtime", "lockstep"):
             raise ValueError(f"timing must be realtime or lockstep, not {timing!r}")
         self.timing = timing
         self.rig = Rig(
-            scenario, codec, lockstep=timing == "lockstep", release=release, preload_nm=preload_nm
+            scenario,
+            codec,
+            lockstep=timing == "lockstep",
+            release=release,
+            preload_nm=preload_nm,
+            miswired=miswired,
         )
         self.bus = bus
         self.scenario = scenario

@@ -428,6 +428,11 @@ _HEAVY_COMMANDS = {
         "add_report_command",
         "figures and a summary of a recorded run",
     ),
+    "check": (
+        "dadhil.app.check",
+        "add_check_command",
+        "preflight of a new rig: nodes, rates, states, encoder noise, bus load; --jog: signs, gap",
+    ),
 }
 
 

@@ -1,0 +1,1085 @@
+"""``dadhil check``: the preflight a person runs before the first closed-loop run on a rig.
+
+What it is for
+    A new rig (or the emulator playing a faulty one) is checked in two parts,
+    each item judged PASS / WARN / FAIL with one line that says what to fix:
+
+    * **passive** (always; sends nothing at all): listen ``--listen-s`` seconds
+      and report which nodes were heard, each message's rate against its DBC
+      cycle time, the E2E health (rejections by reason, the codec's
+      :class:`~dadhil.protocol.codec.Receiver`), the drives' states and fault
+      bits, the encoder's mean angle and noise, the bus load, and whether
+      another controller is on the bus (a FAIL: two controllers must never
+      command the same drives);
+    * **jog** (``--jog --torque-limit NM --envelope-rad RAD``): act as the
+      controller for a few seconds, as ``dadhil.node.supervisor`` does
+      (heartbeats, INIT then READY arming, RUNNING releases the emulator's
+      brake), and measure the drive signs, the backlash gap and the preload.
+
+Jog procedure (docs/design.md §2 for the plant, §4 for the protocol)
+    The pendulum is unstable under gravity (inverted) and the drives are
+    torque sources, so nothing stands still on its own once the brake lets go.
+    Every step watches the load encoder: an angle more than ``--envelope-rad``
+    from the start angle stops the jog at once (both drives DISABLE, then
+    ESTOP if a drive still says ARMED), and so does a drive FAULT or Ctrl-C.
+
+    1. *Sign of drive 1*: drive 2 DISABLEd, drive 1 ramps to +``jog`` (the
+       torque limit) in 30 ms and holds it until the load has moved a fifth of the
+       envelope (or 0.6 s). The jog torque is required to be at least twice the
+       gravity torque at the envelope's edge (checked before anything is sent),
+       so the direction of travel is the drive's sign and not gravity's.
+    2. *Hold*: drive 1 alone, with the sign just measured, holds the start
+       angle with a PD law (natural frequency 15 rad/s on the scenario's
+       inertia). Gravity presses its mesh to one side, so the hold does not
+       cross the gap.
+    3. *Sign of drive 2*: while drive 1 holds, drive 2 pushes +``jog``/2 for
+       0.3 s; the hold gives way by ``N tau / Kp``, positive for a drive that
+       pushes the load positive. Drive 2 must push it negative (mirrored).
+    4. *Gap* (both signs right), three times, median: from a dual-drive hold
+       (step 5's allocation at the bias), drive 2 is DISABLEd and drive 1 steps
+       to -``jog``. Its rotor leaves its positive flank, crosses the whole gap
+       2 alpha in free flight (relative acceleration a_r = N tau / J_m'), hits
+       the negative flank and drags the load along. The load encoder sees free
+       fall under gravity (plus the hold's residual motion, a line fitted to its
+       last 30 ms) until the hit and the pair accelerating after it; the flight
+       time t_f is fitted to the measured excess over that (a one-parameter
+       least-squares fit of :func:`excess_model`, with the hit's restitution
+       from the mesh stiffness and damping), and alpha = a_r t_f^2 / 4. It uses
+       the scenario's rotor and load inertias: it measures alpha J_m', not alpha.
+       The step ends 10 mrad beyond free fall, well inside the envelope.
+    5. *Preload* (a proxy): under a dual-drive hold (tau_1 = b + max(u, 0),
+       tau_2 = b + max(-u, 0), as the controller allocates), the preload b is
+       halved from ``controller.bias_nm`` down to bias/8, and the smallest b
+       at which the load stays still (encoder std below 3 counts over the last
+       0.3 s of 0.8 s: no chatter across the gap) is reported. The configured
+       bias must hold; the smallest holding preload is what the rig needs at
+       rest, not under the run's accelerations (the emulator holds at any b > 0).
+
+    The drives are DISABLEd at the end, also on Ctrl-C and on any error.
+
+Accuracy (the emulator, ``paper``, 0.05 N m, envelope 0.2 rad, 2-core VM)
+    Signs: travel of +40 mrad (drive 1) and -30 mrad (drive 2), against a
+    threshold of 1 % of the envelope. Gap: +25 % to +35 % high, spread +-5 %
+    (a gap twice the configured one reads +110 % to +125 %), hence
+    :data:`GAP_TOLERANCE` = 50 %. The jog takes about 6 s.
+
+Structure
+    The judgements are pure functions (numbers in, :class:`Item` verdicts out,
+    ``tests/unit/test_check.py``); :class:`BusSession` and :func:`run_jog`
+    are the shell that owns the bus and the clock.
+
+Limits: the native dadhil drive profile only (the packaged DBC or ``--dbc``);
+    one encoder, two drives; the gap estimate assumes torque-source drives
+    (current loop lag from the scenario) and an inelastic hit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import enum
+import gc
+import json
+import logging
+import math
+import signal
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from dadhil.bus.busload import bus_load, frame_bits
+from dadhil.bus.shell import (
+    EXIT_FAULT,
+    EXIT_OK,
+    EXIT_USAGE,
+    OneLineParser,
+    add_bus_arguments,
+    bus_kwargs,
+    number,
+    open_bus,
+)
+from dadhil.config import Scenario, load_scenario
+from dadhil.errors import ConfigError, DadhilError
+from dadhil.protocol.codec import (
+    Codec,
+    ControllerState,
+    DriveMode,
+    DriveState,
+    EstopReason,
+    FrameError,
+    Node,
+    fault_names,
+)
+from dadhil.protocol.encoder import TWO_PI, counts_to_rad
+
+log = logging.getLogger("dadhil.check")
+
+DEFAULT_BITRATE = 1_000_000
+GAP_TOLERANCE = 0.50
+"""Relative error of the measured backlash gap that still passes.
+
+Measured on the emulator (``paper``, 0.05 N m jog, 6 steps in 2 runs): the
+estimate reads +25 % to +35 % high (the rotor re-hits after its bounce, which
+the one-bounce model leaves out) with a spread of +-5 %. 50 % passes that and
+fails a gap twice the configured one (+100 % and more)."""
+RATE_WARN = 0.10  # a cyclic message 10 % off its DBC rate is a WARN, 50 % a FAIL
+RATE_FAIL = 0.50
+BUS_LOAD_WARN = 0.5
+BUS_LOAD_FAIL = 0.8
+NOISE_WARN_COUNTS = 3.0  # beyond the scenario's noise plus quantization
+GRAVITY_MARGIN = 2.0  # the jog torque must beat gravity at the envelope's edge by this
+HOLD_OMEGA = 15.0  # rad/s, natural frequency of the PD hold
+HOLD_ZETA = 0.8
+GAP_STEP_TRAVEL_RAD = 0.01  # the gap step ends when the load has moved this beyond free fall
+
+
+class CheckError(DadhilError):
+    """Bad input to ``dadhil check`` (refused before anything is sent)."""
+
+
+class Verdict(enum.Enum):
+    PASS = "PASS"
+    WARN = "WARN"
+    FAIL = "FAIL"
+    SKIP = "SKIP"  # not measured (a previous step failed or was not asked for)
+
+
+@dataclass(frozen=True)
+class Item:
+    """One line of the report: what was checked, the figure, the verdict, what to do."""
+
+    name: str
+    verdict: Verdict
+    value: str
+    advice: str = ""
+    figures: dict[str, Any] = field(default_factory=dict)
+
+
+def overall(items: Sequence[Item]) -> Verdict:
+    """FAIL if any item fails, else PASS (WARN and SKIP items do not fail a check)."""
+    return Verdict.FAIL if any(i.verdict is Verdict.FAIL for i in items) else Verdict.PASS
+
+
+# --------------------------------------------------------------------------- passive core
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What the passive listen saw, as plain numbers (the input of :func:`judge_passive`)."""
+
+    window_s: float
+    counts: dict[str, int]  # accepted frames per message name
+    rejected: dict[str, int]  # E2E rejections by reason
+    drive_state: dict[int, int | None]  # last DriveState value per drive (None: not heard)
+    drive_fault: dict[int, int]  # OR of the fault bits seen per drive
+    encoder_counts: list[int]
+    heartbeat_states: list[int]  # CTRL_HEARTBEAT states heard from another controller
+    busy_s: float  # bus time of every frame heard
+    bitrate: int
+
+
+_SENDER = {
+    "ENC_POS": ("ENC", "is the encoder node powered and on this bus"),
+    "DRV1_STATUS": ("DRV1", "is drive 1 powered and on this bus"),
+    "DRV2_STATUS": ("DRV2", "is drive 2 powered and on this bus"),
+}
+
+
+def judge_rate(name: str, count: int, window_s: float, cycle_s: float, bitrate: int) -> Item:
+    """A cyclic message: heard at all, and at its DBC rate (10 % WARN, 50 % FAIL)."""
+    node, question = _SENDER[name]
+    expected = window_s / cycle_s
+    figures = {"count": count, "rate_hz": count / window_s, "dbc_rate_hz": 1.0 / cycle_s}
+    if count == 0:
+        return Item(
+            name,
+            Verdict.FAIL,
+            "not heard",
+            f"{name} not heard: {question} at {bitrate / 1e6:g} Mbit/s?",
+            figures,
+        )
+    ratio = count / expected
+    value = f"{count / window_s:.1f} Hz (DBC {1.0 / cycle_s:g} Hz)"
+    off = abs(ratio - 1.0)
+    if off > RATE_FAIL:
+        return Item(
+            name,
+            Verdict.FAIL,
+            value,
+            f"{node} sends {name} at {ratio:.0%} of its DBC rate: check its cycle time "
+            "setting and the bus load",
+            figures,
+        )
+    if off > RATE_WARN:
+        return Item(
+            name,
+            Verdict.WARN,
+            value,
+            f"{node} rate is {ratio:.0%} of the DBC's: frames lost or a slow host",
+            figures,
+        )
+    return Item(name, Verdict.PASS, value, "", figures)
+
+
+def judge_other_controller(states: Sequence[int]) -> Item:
+    """Any CTRL_HEARTBEAT heard while we send nothing is a second controller: FAIL."""
+    if not states:
+        return Item("other controller", Verdict.PASS, "none", "")
+    names = sorted({_enum_name(ControllerState, s) for s in states})
+    return Item(
+        "other controller",
+        Verdict.FAIL,
+        f"{len(states)} CTRL_HEARTBEAT ({', '.join(names)})",
+        "another controller is on the bus: stop it (dadhil run / hil) before checking or running",
+        {"heartbeats": len(states)},
+    )
+
+
+def judge_e2e(rejected: dict[str, int]) -> Item:
+    """E2E rejections by reason: any CRC, DLC or value error is a FAIL, counter jumps a WARN."""
+    total = sum(rejected.values())
+    value = "none" if total == 0 else ", ".join(f"{k} {v}" for k, v in rejected.items() if v)
+    hard = rejected.get("crc", 0) + rejected.get("dlc", 0) + rejected.get("value", 0)
+    if hard:
+        return Item(
+            "E2E",
+            Verdict.FAIL,
+            value,
+            "corrupted frames: check termination (60 ohm between CAN_H and CAN_L), "
+            "wiring, and that every node uses this DBC",
+            dict(rejected),
+        )
+    if total:
+        return Item(
+            "E2E",
+            Verdict.WARN,
+            value,
+            "counter jumps or repeats: frames are lost or repeated (bus load, a slow host)",
+            dict(rejected),
+        )
+    return Item("E2E", Verdict.PASS, value, "", dict(rejected))
+
+
+def judge_drive(drive: int, state: int | None, faults: int) -> Item:
+    """A drive's reported state: IDLE is ready, BOOT a WARN, ARMED or FAULT a FAIL."""
+    name = f"DRV{drive} state"
+    if state is None:
+        return Item(name, Verdict.SKIP, "not heard", "")
+    st = _enum_name(DriveState, state)
+    value = f"{st}, faults {fault_names(faults)}"
+    figures = {"state": st, "faults": faults}
+    if state == DriveState.FAULT:
+        return Item(
+            name,
+            Verdict.FAIL,
+            value,
+            f"drive {drive} in FAULT ({fault_names(faults)}): fix the cause, a DISABLE "
+            "command clears it",
+            figures,
+        )
+    if state == DriveState.ARMED:
+        return Item(
+            name,
+            Verdict.FAIL,
+            value,
+            f"drive {drive} is ARMED with no controller of ours: something else commands it",
+            figures,
+        )
+    if state == DriveState.BOOT:
+        return Item(name, Verdict.WARN, value, f"drive {drive} still booting: check again", figures)
+    return Item(name, Verdict.PASS, value, "", figures)
+
+
+def encoder_stats(counts: Sequence[int], counts_per_rev: int) -> tuple[float, float]:
+    """Mean angle (rad, the middle of the mean count) and std (counts) of the readings."""
+    if not counts:
+        return math.nan, math.nan
+    mean = statistics.fmean(counts)
+    std = statistics.pstdev(counts) if len(counts) > 1 else 0.0
+    return counts_to_rad(0, counts_per_rev) + mean * TWO_PI / counts_per_rev, std
+
+
+def judge_encoder(counts: Sequence[int], counts_per_rev: int, noise_rad: float) -> Item:
+    """Encoder noise over the window against the scenario's noise plus quantization."""
+    if not counts:
+        return Item("encoder", Verdict.SKIP, "no reading", "")
+    mean, std = encoder_stats(counts, counts_per_rev)
+    q = TWO_PI / counts_per_rev
+    expected = math.hypot(noise_rad / q, math.sqrt(1 / 12))
+    value = f"{mean:+.4f} rad, std {std:.2f} counts ({counts_per_rev} counts/rev)"
+    figures = {"mean_rad": mean, "std_counts": std, "expected_std_counts": expected}
+    if std > expected + NOISE_WARN_COUNTS:
+        return Item(
+            "encoder",
+            Verdict.WARN,
+            value,
+            f"noisier than the scenario's {expected:.2f} counts: is the rig moving, "
+            "or the encoder cable shielded?",
+            figures,
+        )
+    return Item("encoder", Verdict.PASS, value, "", figures)
+
+
+def judge_busload(load: float) -> Item:
+    """Worst-case bus load over the window: 50 % WARN, 80 % FAIL."""
+    value = f"{load:.1%}"
+    figures = {"bus_load": load}
+    if load > BUS_LOAD_FAIL:
+        return Item(
+            "bus load", Verdict.FAIL, value, "bus nearly saturated: raise the bitrate", figures
+        )
+    if load > BUS_LOAD_WARN:
+        return Item(
+            "bus load", Verdict.WARN, value, "little headroom left for the controller", figures
+        )
+    return Item("bus load", Verdict.PASS, value, "", figures)
+
+
+def judge_passive(obs: Observation, codec: Codec, scenario: Scenario) -> list[Item]:
+    """Every passive item from one :class:`Observation`."""
+    items = []
+    for name in ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS"):
+        cycle = codec.cycle_time_s(name)
+        assert cycle is not None  # cyclic by the DBC contract
+        items.append(judge_rate(name, obs.counts.get(name, 0), obs.window_s, cycle, obs.bitrate))
+    items.append(judge_other_controller(obs.heartbeat_states))
+    items.append(judge_e2e(obs.rejected))
+    for drive in (1, 2):
+        items.append(judge_drive(drive, obs.drive_state.get(drive), obs.drive_fault.get(drive, 0)))
+    items.append(
+        judge_encoder(
+            obs.encoder_counts, scenario.encoder.counts_per_rev, scenario.encoder.noise_rad
+        )
+    )
+    items.append(judge_busload(bus_load(obs.busy_s, obs.window_s)))
+    return items
+
+
+# --------------------------------------------------------------------------- jog core
+
+
+@dataclass(frozen=True)
+class JogLimits:
+    torque_nm: float
+    envelope_rad: float
+
+
+def gravity_torque_nm(scenario: Scenario, angle_rad: float) -> float:
+    """Motor-side torque gravity exerts at a load angle: m g l |sin| / N."""
+    p = scenario.plant
+    return p.mass_kg * p.gravity_m_s2 * p.com_distance_m * abs(math.sin(angle_rad)) / p.gear_ratio
+
+
+def check_jog_limits(
+    scenario: Scenario, torque_nm: float | None, envelope_rad: float | None
+) -> JogLimits:
+    """The jog's limits, refused (:class:`CheckError`) before anything is sent."""
+    if torque_nm is None or envelope_rad is None:
+        raise CheckError("--jog needs --torque-limit NM and --envelope-rad RAD")
+    limit = scenario.drive.torque_limit_nm
+    if not 0 < torque_nm <= limit:
+        raise CheckError(
+            f"--torque-limit {torque_nm:g}: expected 0 < NM <= the drive limit "
+            f"drive.torque_limit_nm = {limit:g} of {scenario.source}"
+        )
+    if not 0 < envelope_rad <= 1.0:
+        raise CheckError(f"--envelope-rad {envelope_rad:g}: expected 0 < RAD <= 1")
+    edge = abs(scenario.plant.initial_angle_rad) + envelope_rad
+    need = GRAVITY_MARGIN * gravity_torque_nm(scenario, min(edge, math.pi / 2))
+    if torque_nm < need:
+        raise CheckError(
+            f"--torque-limit {torque_nm:g}: gravity at the envelope's edge needs at least "
+            f"{need:.4g} N m for the jog's direction to be the drive's"
+        )
+    return JogLimits(torque_nm, envelope_rad)
+
+
+def judge_sign(drive: int, moved_rad: float | None, envelope_rad: float) -> Item:
+    """Drive 1 positive must move the load positive, drive 2 positive negative.
+
+    ``moved_rad``: load travel caused by a positive command on the drive (None:
+    not measured). Less than 1 % of the envelope is no evidence either way.
+    """
+    name = f"DRV{drive} sign"
+    if moved_rad is None:
+        return Item(name, Verdict.SKIP, "not measured", "")
+    want = 1.0 if drive == 1 else -1.0
+    value = f"{moved_rad:+.4f} rad for a positive command"
+    figures = {"moved_rad": moved_rad}
+    if abs(moved_rad) < 0.01 * envelope_rad:
+        return Item(
+            name,
+            Verdict.FAIL,
+            value,
+            f"drive {drive} did not move the load: is its motor connected and the brake off?",
+            figures,
+        )
+    if math.copysign(1.0, moved_rad) != want:
+        way = "positive" if drive == 1 else "negative (mirrored mount)"
+        return Item(
+            name,
+            Verdict.FAIL,
+            value,
+            f"drive {drive} sign is wrong: a positive command must move the load {way}; "
+            "swap its motor phases or invert its torque sign in the drive",
+            figures,
+        )
+    return Item(name, Verdict.PASS, value, "", figures)
+
+
+@dataclass(frozen=True)
+class GapModel:
+    """What :func:`estimate_gap` assumes of the rig (all from the scenario, load side)."""
+
+    rotor_accel: float  # N tau / J_m': the free rotor's acceleration relative to the load
+    pair_accel: float  # N tau / (J + J_m'): the load's extra acceleration once in contact
+    lag_s: float  # current-loop lag (the torque reaches tau about this late)
+    restitution: float = 0.0  # of the hit: the load gets (1 + e) times the inelastic momentum
+
+    @classmethod
+    def of(cls, scenario: Scenario, torque_nm: float) -> GapModel:
+        p = scenario.plant
+        n = p.gear_ratio
+        jm = p.motor_inertia_kg_m2 * n * n
+        j = p.load_inertia_kg_m2 + p.mass_kg * p.com_distance_m**2
+        # A damped contact spring between the rotor and the (much heavier) load:
+        # zeta = c_s / (2 sqrt(k_s J_m')), e = exp(-pi zeta / sqrt(1 - zeta^2)).
+        zeta = p.mesh_damping_nms_rad / (2 * math.sqrt(p.mesh_stiffness_nm_rad * jm))
+        e = math.exp(-math.pi * zeta / math.sqrt(1 - zeta * zeta)) if zeta < 1 else 0.0
+        return cls(n * torque_nm / jm, n * torque_nm / (j + jm), scenario.drive.current_lag_s, e)
+
+
+def excess_model(model: GapModel, flight_s: float, t: float) -> float:
+    """Load travel beyond free fall at ``t`` after the step, for a flight of ``flight_s``.
+
+    After the hit (at ``lag + flight``) the load takes the rotor's momentum
+    and the pair accelerates together: ``dv (t - t_hit) + a (t - t_hit)^2 / 2``
+    with ``dv = (1 + e) a_pair * flight`` (the rotor's relative velocity a_r t_f
+    times J_m' / (J + J_m'), times 1 + e for a hit with restitution e).
+    """
+    dt = t - model.lag_s - flight_s
+    if dt <= 0:
+        return 0.0
+    kick = (1.0 + model.restitution) * model.pair_accel * flight_s
+    return kick * dt + 0.5 * model.pair_accel * dt * dt
+
+
+def estimate_gap(
+    model: GapModel, times: Sequence[float], excess: Sequence[float]
+) -> tuple[float, float]:
+    """Backlash half gap alpha from one step: ``(alpha_rad, flight_s)``.
+
+    ``times``: seconds since the step command; ``excess``: load travel beyond
+    free fall (rad, signed in the step's direction). The flight time is the
+    least-squares fit of :func:`excess_model` (a grid of 0.1 ms, 0..200 ms),
+    and alpha = a_r t_f^2 / 4 (the rotor crosses 2 alpha from rest relative
+    to the load). Raises ValueError with fewer than 10 samples.
+    """
+    if len(times) < 10 or len(times) != len(excess):
+        raise ValueError("estimate_gap needs at least 10 samples of times and excess")
+    tf = np.arange(2001)[:, None] * 1e-4
+    dt = np.maximum(np.asarray(times)[None, :] - model.lag_s - tf, 0.0)
+    kick = 1.0 + model.restitution
+    predicted = model.pair_accel * (kick * tf * dt + 0.5 * dt * dt)  # excess_model, vectorised
+    cost = ((np.asarray(excess)[None, :] - predicted) ** 2).sum(axis=1)
+    best = float(tf[int(np.argmin(cost)), 0])
+    return model.rotor_accel * best * best / 4.0, best
+
+
+def judge_gap(measured: Sequence[float], configured: float, tolerance: float) -> Item:
+    """Median of the measured half gaps against ``plant.backlash_half_gap_rad``."""
+    if not measured:
+        return Item("backlash gap", Verdict.SKIP, "not measured", "")
+    med = statistics.median(measured)
+    rel = (med - configured) / configured if configured > 0 else math.inf
+    value = f"half gap {med * 1e3:.1f} mrad (scenario {configured * 1e3:.1f} mrad, {rel:+.0%})"
+    figures = {"measured_rad": list(measured), "median_rad": med, "configured_rad": configured}
+    figures["relative_error"] = rel
+    if abs(rel) > tolerance:
+        return Item(
+            "backlash gap",
+            Verdict.FAIL,
+            value,
+            f"backlash gap off by {rel:+.0%} (tolerance {tolerance:.0%}): set "
+            "plant.backlash_half_gap_rad to the rig's, or fix the gear mesh",
+            figures,
+        )
+    return Item("backlash gap", Verdict.PASS, value, "", figures)
+
+
+def judge_preload(holds: dict[float, bool], bias_nm: float) -> Item:
+    """``holds``: preload tried -> the load stayed still. The configured bias must hold."""
+    if not holds:
+        return Item("preload", Verdict.SKIP, "not measured", "")
+    held = sorted(b for b, ok in holds.items() if ok)
+    smallest = held[0] if held else None
+    figures = {"tried_nm": {f"{b:g}": ok for b, ok in holds.items()}, "smallest_nm": smallest}
+    figures["bias_nm"] = bias_nm
+    if smallest is None or not holds.get(bias_nm, False):
+        return Item(
+            "preload",
+            Verdict.FAIL,
+            f"the bias {bias_nm:g} N m does not hold the load still",
+            "raise controller.bias_nm, or look for friction or ripple in the drives",
+            figures,
+        )
+    return Item(
+        "preload",
+        Verdict.PASS,
+        f"holds from {smallest:g} N m (bias {bias_nm:g} N m)",
+        "",
+        figures,
+    )
+
+
+def still(angles: Sequence[float], count_rad: float) -> bool:
+    """The preload test's "the load stays still": the readings' std is below 3 counts.
+
+    A mesh that opens under the hold chatters across its gap (a limit cycle of
+    many counts); the hold's steady offset from the start angle (gravity over
+    the PD's stiffness) is not the mesh's doing and is not judged.
+    """
+    if len(angles) < 10:
+        return False
+    return statistics.pstdev(angles) < 3 * count_rad
+
+
+def _enum_name(enum_cls: Any, value: int) -> str:
+    try:
+        return str(enum_cls(value).name)
+    except ValueError:
+        return str(value)
+
+
+# --------------------------------------------------------------------------- the shell
+
+
+class JogStop(Exception):
+    """The jog stops now (envelope, a drive FAULT, a signal): the reason is the message."""
+
+
+@dataclass
+class _Reading:
+    t: float
+    theta: float
+    omega: float
+
+
+class BusSession:
+    """The bus, the clock and the frames: everything the jog needs, nothing it decides.
+
+    :meth:`cycle` waits for the next ENC_POS, then sends the commands given
+    (``None`` torque: DISABLE) and a heartbeat every 100 ms.
+    """
+
+    def __init__(self, bus: can.BusABC, codec: Codec, scenario: Scenario) -> None:
+        self.bus = bus
+        self.codec = codec
+        self.scenario = scenario
+        self.rx = codec.receiver(None)
+        self.cpr = scenario.encoder.counts_per_rev
+        self.ids = {name: codec.frame_id(name) for name in codec.messages}
+        self.tx = {
+            name: codec.encoder(name, saturate=name != "ESTOP")
+            for name in ("DRV1_CMD", "DRV2_CMD", "CTRL_HEARTBEAT", "ESTOP")
+        }
+        self.state: dict[int, int | None] = {1: None, 2: None}
+        self.fault: dict[int, int] = {1: 0, 2: 0}
+        self.torque_meas: dict[int, float] = {1: 0.0, 2: 0.0}
+        self.hb_state = ControllerState.INIT
+        self._last_hb = -math.inf
+        self.stop_reason: str | None = None
+        self.last: _Reading | None = None
+
+    def send(self, name: str, *values: Any) -> float:
+        t = time.time()
+        msg = can.Message(
+            arbitration_id=self.ids[name],
+            data=self.tx[name].pack(*values),
+            is_extended_id=False,
+        )
+        self.bus.send(msg, timeout=0.01)
+        return t
+
+    def heartbeat(self, state: ControllerState) -> None:
+        self.hb_state = state
+        self.send("CTRL_HEARTBEAT", int(state))
+        self._last_hb = time.monotonic()
+
+    def _frame(self, msg: can.Message) -> _Reading | None:
+        try:
+            name, values = self.rx.unpack(msg.arbitration_id, msg.data)
+        except FrameError:
+            return None
+        if name == "ENC_POS":
+            return _Reading(msg.timestamp, counts_to_rad(values[0], self.cpr), values[1])
+        if name in ("DRV1_STATUS", "DRV2_STATUS"):
+            k = 1 if name == "DRV1_STATUS" else 2
+            self.state[k] = values[0]
+            self.fault[k] = values[1]
+            self.torque_meas[k] = values[2]
+        return None
+
+    def next_reading(self, timeout_s: float = 0.5) -> _Reading:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self.stop_reason is not None:
+                raise JogStop(self.stop_reason)
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise JogStop(f"no ENC_POS for {timeout_s:g} s")
+            msg = self.bus.recv(min(left, 0.05))
+            if msg is None or msg.is_error_frame or msg.is_extended_id:
+                continue
+            reading = self._frame(msg)
+            if reading is not None:
+                self.last = reading
+                return reading
+
+    def cycle(self, tau1: float | None, tau2: float | None) -> None:
+        """Commands now (None: DISABLE), and the heartbeat when 100 ms are up."""
+        for name, tau in (("DRV1_CMD", tau1), ("DRV2_CMD", tau2)):
+            if tau is None:
+                self.send(name, 0.0, int(DriveMode.DISABLE))
+            else:
+                self.send(name, tau, int(DriveMode.TORQUE))
+        if time.monotonic() - self._last_hb >= 0.1:
+            self.heartbeat(self.hb_state)
+
+    def disarm(self) -> None:
+        """DISABLE both for 50 ms, then ESTOP if a drive still says ARMED."""
+        end = time.monotonic() + 0.05
+        self.hb_state = ControllerState.STOPPING
+        while time.monotonic() < end:
+            self.cycle(None, None)
+            with _suppress_stop():
+                self.next_reading(0.02)
+        if DriveState.ARMED in (self.state[1], self.state[2]):
+            log.warning("a drive still reports ARMED after DISABLE: ESTOP")
+            self.send("ESTOP", int(Node.CTRL), int(EstopReason.FAULT))
+
+
+class _suppress_stop:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> bool:
+        return exc_type is JogStop
+
+
+def listen(
+    bus: can.BusABC, codec: Codec, scenario: Scenario, seconds: float, bitrate: int
+) -> Observation:
+    """The passive part: read every frame for ``seconds``; send nothing."""
+    rx = codec.receiver(None)
+    names = {codec.frame_id(n): n for n in codec.messages}
+    counts: dict[str, int] = {}
+    state: dict[int, int | None] = {1: None, 2: None}
+    faults = {1: 0, 2: 0}
+    enc: list[int] = []
+    hbs: list[int] = []
+    busy = 0.0
+    start = time.monotonic()
+    end = start + seconds
+    while (left := end - time.monotonic()) > 0:
+        msg = bus.recv(min(left, 0.1))
+        if msg is None:
+            continue
+        bits = frame_bits(
+            len(msg.data),
+            extended=msg.is_extended_id,
+            fd=msg.is_fd,
+            bitrate_switch=msg.bitrate_switch,
+            remote=msg.is_remote_frame,
+            error=msg.is_error_frame,
+        )
+        busy += bits.duration(bitrate)
+        if msg.is_error_frame or msg.is_extended_id or msg.arbitration_id not in names:
+            continue
+        try:
+            name, values = rx.unpack(msg.arbitration_id, msg.data)
+        except FrameError:
+            continue
+        counts[name] = counts.get(name, 0) + 1
+        if name == "ENC_POS":
+            enc.append(values[0])
+        elif name in ("DRV1_STATUS", "DRV2_STATUS"):
+            k = 1 if name == "DRV1_STATUS" else 2
+            state[k] = values[0]
+            faults[k] |= values[1] & ~8  # CLAMP is a flag, not a fault
+        elif name == "CTRL_HEARTBEAT":
+            hbs.append(values[0])
+    window = time.monotonic() - start
+    return Observation(
+        window_s=window,
+        counts=counts,
+        rejected={k: v for k, v in rx.stats.by_reason().items() if k != "unknown_id"},
+        drive_state=state,
+        drive_fault=faults,
+        encoder_counts=enc,
+        heartbeat_states=hbs,
+        busy_s=busy,
+        bitrate=bitrate,
+    )
+
+
+@dataclass
+class JogResult:
+    moved: dict[int, float | None] = field(default_factory=lambda: {1: None, 2: None})
+    gap_traces: list[tuple[list[float], list[float]]] = field(default_factory=list)
+    gaps: list[float] = field(default_factory=list)
+    flights_s: list[float] = field(default_factory=list)
+    preload_holds: dict[float, bool] = field(default_factory=dict)
+    preload_stats: dict[str, tuple[float, float]] = field(
+        default_factory=dict
+    )  # mean off, std counts
+    start_rad: float | None = None
+    stopped: str | None = None
+
+
+class _Jog:
+    """The jog procedure of the module docstring, step by step, over a :class:`BusSession`."""
+
+    def __init__(self, s: BusSession, scenario: Scenario, limits: JogLimits) -> None:
+        self.s = s
+        self.sc = scenario
+        self.lim = limits
+        p = scenario.plant
+        self.n = p.gear_ratio
+        self.j = p.load_inertia_kg_m2 + p.mass_kg * p.com_distance_m**2
+        self.jm = p.motor_inertia_kg_m2 * self.n**2
+        self.g = p.mass_kg * p.gravity_m_s2 * p.com_distance_m
+        self.g *= 1.0 if p.orientation == "inverted" else -1.0
+        jt = self.j + self.jm
+        self.kp = (jt * HOLD_OMEGA**2 + max(self.g, 0.0)) / self.n  # motor side, per rad
+        self.kd = 2 * HOLD_ZETA * jt * HOLD_OMEGA / self.n
+        self.theta0 = 0.0
+        self.r = JogResult()
+
+    def reading(self) -> _Reading:
+        rd = self.s.next_reading()
+        if self.r.start_rad is not None and abs(rd.theta - self.theta0) > self.lim.envelope_rad:
+            raise JogStop(
+                f"load left the envelope: {rd.theta - self.theta0:+.3f} rad from the start"
+            )
+        for k in (1, 2):
+            if self.s.state[k] == DriveState.FAULT:
+                raise JogStop(f"drive {k} FAULT ({fault_names(self.s.fault[k])})")
+        return rd
+
+    def pd(self, rd: _Reading, sign: float) -> float:
+        u = -self.kp * (rd.theta - self.theta0) - self.kd * rd.omega
+        u = max(-self.lim.torque_nm, min(self.lim.torque_nm, u))
+        return sign * u
+
+    def arm(self) -> None:
+        s = self.s
+        s.heartbeat(ControllerState.INIT)
+        t_end = time.monotonic() + 10.0
+        while not (s.state[1] in (DriveState.IDLE, DriveState.ARMED) and s.state[2] is not None):
+            if time.monotonic() > t_end:
+                raise JogStop(f"drives not IDLE within 10 s (DRV1 {s.state[1]}, DRV2 {s.state[2]})")
+            self.reading()
+            s.cycle(None, None)
+        s.heartbeat(ControllerState.READY)
+        while s.state[1] != DriveState.ARMED:
+            if time.monotonic() > t_end:
+                raise JogStop("drive 1 not ARMED within 10 s")
+            self.reading()
+            s.cycle(0.0, None)
+        rd = self.reading()
+        self.theta0 = rd.theta
+        self.r.start_rad = rd.theta
+        s.heartbeat(ControllerState.RUNNING)  # the emulator's brake lets go
+
+    def sign1(self) -> None:
+        tau = self.lim.torque_nm
+        t0 = None
+        while True:
+            rd = self.reading()
+            if t0 is None:
+                t0 = rd.t
+            el = rd.t - t0
+            moved = rd.theta - self.theta0
+            if abs(moved) >= 0.2 * self.lim.envelope_rad or el > 0.6:
+                self.r.moved[1] = moved
+                return
+            self.s.cycle(tau * min(1.0, el / 0.03), None)
+
+    def hold(
+        self, seconds: float, sign1: float, tau2: Callable[[float], float | None]
+    ) -> list[_Reading]:
+        out: list[_Reading] = []
+        t0 = None
+        while True:
+            rd = self.reading()
+            t0 = rd.t if t0 is None else t0
+            if rd.t - t0 > seconds:
+                return out
+            out.append(rd)
+            self.s.cycle(self.pd(rd, sign1), tau2(rd.t - t0))
+
+    def sign2(self, sign1: float) -> None:
+        self.hold(0.6, sign1, lambda _t: None)
+        before = self.hold(0.15, sign1, lambda _t: 0.0)
+        push = 0.5 * self.lim.torque_nm
+        during = self.hold(0.3, sign1, lambda t: push * min(1.0, t / 0.03))
+        base = statistics.fmean(r.theta for r in before[-100:])
+        moved = statistics.fmean(r.theta for r in during[-100:]) - base
+        self.r.moved[2] = moved
+        self.hold(0.3, sign1, lambda _t: None)
+
+    def gap(self, repeats: int) -> None:
+        tau = self.lim.torque_nm
+        for _ in range(repeats):
+            held = self.dual_hold(0.8, self.sc.controller.bias_nm)
+            # Where the load would have gone without the step: a line through the
+            # hold's last 30 ms (its residual motion), plus free fall below.
+            tail = held[-30:]
+            slope, theta_h = np.polyfit(
+                [r.t - tail[-1].t for r in tail], [r.theta for r in tail], 1
+            )
+            t_last = tail[-1].t
+            direction = -1.0  # drive 1's rotor leaves its positive flank for the negative one
+            a_g = self.g * math.sin(theta_h) / (self.j + self.jm)
+            t_step = self.s.send("DRV1_CMD", direction * tau, int(DriveMode.TORQUE))
+            self.s.send("DRV2_CMD", 0.0, int(DriveMode.DISABLE))
+            times, excess = [], []
+            while True:
+                rd = self.reading()
+                t = rd.t - t_step
+                if t > 0:
+                    times.append(t)
+                    free = 0.5 * a_g * t * t
+                    line = theta_h + slope * (rd.t - t_last)
+                    excess.append(direction * (rd.theta - line - free))
+                # Enough after the hit for the fit, and back to the hold well inside the envelope.
+                if (excess and excess[-1] > GAP_STEP_TRAVEL_RAD) or t > 0.2:
+                    break
+                self.s.cycle(direction * tau, None)
+            # The fit runs after the jog: a stall here would trip the drives' watchdog.
+            self.r.gap_traces.append((times, excess))
+
+    def dual_hold(self, seconds: float, b: float) -> list[_Reading]:
+        """Both drives, as the controller allocates: tau_1 - tau_2 = u, min(tau_1, tau_2) = b."""
+        out: list[_Reading] = []
+        t0 = None
+        while True:
+            rd = self.reading()
+            t0 = rd.t if t0 is None else t0
+            if rd.t - t0 > seconds:
+                return out
+            out.append(rd)
+            u = self.pd(rd, 1.0)
+            self.s.cycle(b + max(u, 0.0), b + max(-u, 0.0))
+
+    def preload(self) -> None:
+        bias = self.sc.controller.bias_nm
+        count_rad = TWO_PI / self.s.cpr
+        for b in (bias, bias / 2, bias / 4, bias / 8):
+            angles = [r.theta for r in self.dual_hold(0.8, b)[-300:]]
+            self.r.preload_holds[b] = still(angles, count_rad)
+            self.r.preload_stats[f"{b:g}"] = (
+                statistics.fmean(angles) - self.theta0 if angles else math.nan,
+                statistics.pstdev(angles) / count_rad if len(angles) > 1 else math.nan,
+            )
+
+
+def run_jog(
+    session: BusSession, scenario: Scenario, limits: JogLimits, gap_repeats: int = 3
+) -> JogResult:
+    """The whole jog; the drives are DISABLEd at the end whatever happens."""
+    jog = _Jog(session, scenario, limits)
+    gc_was = gc.isenabled()
+    gc.disable()  # a collection in the middle of a step is a stall the drives see
+    try:
+        jog.arm()
+        jog.sign1()
+        m1 = jog.r.moved[1]
+        if m1 is None or abs(m1) < 0.01 * limits.envelope_rad:
+            return jog.r
+        sign1 = math.copysign(1.0, m1)
+        jog.sign2(sign1)
+        m2 = jog.r.moved[2]
+        if sign1 > 0 and m2 is not None and m2 < 0:
+            jog.gap(gap_repeats)
+            jog.preload()
+    except JogStop as exc:
+        jog.r.stopped = str(exc)
+    finally:
+        session.disarm()
+        if gc_was:
+            gc.enable()
+    model = GapModel.of(scenario, limits.torque_nm)
+    for times, excess in jog.r.gap_traces:
+        try:
+            alpha, tf = estimate_gap(model, times, excess)
+        except ValueError:
+            continue
+        jog.r.gaps.append(alpha)
+        jog.r.flights_s.append(tf)
+    return jog.r
+
+
+def judge_jog(r: JogResult, scenario: Scenario, limits: JogLimits) -> list[Item]:
+    items = [
+        judge_sign(1, r.moved[1], limits.envelope_rad),
+        judge_sign(2, r.moved[2], limits.envelope_rad),
+    ]
+    items.append(judge_gap(r.gaps, scenario.plant.backlash_half_gap_rad, GAP_TOLERANCE))
+    items.append(judge_preload(r.preload_holds, scenario.controller.bias_nm))
+    if r.stopped is not None:
+        items.append(
+            Item(
+                "jog",
+                Verdict.FAIL,
+                "stopped early",
+                f"jog stopped: {r.stopped}",
+                {"stopped": r.stopped},
+            )
+        )
+    return items
+
+
+# --------------------------------------------------------------------------- report
+
+
+def render(items: Sequence[Item], verdict: Verdict) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    table = Table(title="dadhil check")
+    for col in ("item", "verdict", "value", "what to do"):
+        table.add_column(col)
+    colour = {
+        Verdict.PASS: "green",
+        Verdict.WARN: "yellow",
+        Verdict.FAIL: "red",
+        Verdict.SKIP: "dim",
+    }
+    for i in items:
+        v = f"[{colour[i.verdict]}]{i.verdict.value}[/]"
+        table.add_row(escape(i.name), v, escape(i.value), escape(i.advice))
+    console = Console(width=160)
+    console.print(table)
+    failed = [i.name for i in items if i.verdict is Verdict.FAIL]
+    tail = f" ({', '.join(failed)})" if failed else ""
+    console.print(f"overall: {verdict.value}{tail}", markup=False, highlight=False)
+
+
+def to_json(items: Sequence[Item], verdict: Verdict, extra: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "overall": verdict.value,
+        "items": [{**dataclasses.asdict(i), "verdict": i.verdict.value} for i in items],
+        **extra,
+    }
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    scenario = load_scenario(args.scenario)
+    limits = None
+    if args.jog:
+        limits = check_jog_limits(scenario, args.torque_limit, args.envelope_rad)
+    elif args.torque_limit is not None or args.envelope_rad is not None:
+        raise CheckError("--torque-limit and --envelope-rad go with --jog")
+    codec = Codec.load(args.dbc)
+    bitrate = int(args.bitrate or DEFAULT_BITRATE)
+    bus = open_bus(args.interface, args.channel, args.bitrate, **bus_kwargs(args.bus_kwargs))
+    extra: dict[str, Any] = {"scenario": scenario.name, "bitrate": bitrate}
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        obs = listen(bus, codec, scenario, args.listen_s, bitrate)
+        items = judge_passive(obs, codec, scenario)
+        extra["passive"] = dataclasses.asdict(obs) | {"encoder_counts": len(obs.encoder_counts)}
+        if limits is not None:
+            session = BusSession(bus, codec, scenario)
+
+            def on_signal(signum: int, _frame: Any) -> None:
+                session.stop_reason = f"stopped by {signal.Signals(signum).name}"
+
+            signal.signal(signal.SIGINT, on_signal)
+            signal.signal(signal.SIGTERM, on_signal)
+            result = run_jog(session, scenario, limits)
+            items += judge_jog(result, scenario, limits)
+            extra["jog"] = dataclasses.asdict(result) | {
+                "torque_limit_nm": limits.torque_nm,
+                "envelope_rad": limits.envelope_rad,
+                "preload_holds": {f"{k:g}": v for k, v in result.preload_holds.items()},
+            }
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        bus.shutdown()
+    verdict = overall(items)
+    render(items, verdict)
+    if args.json is not None:
+        try:
+            args.json.write_text(
+                json.dumps(to_json(items, verdict, extra), indent=2, default=str) + "\n"
+            )
+        except OSError as exc:
+            raise ConfigError(f"cannot write {args.json}: {exc.strerror}") from None
+    return EXIT_OK if verdict is Verdict.PASS else EXIT_FAULT
+
+
+def add_check_command(subparsers: argparse._SubParsersAction) -> None:
+    """``dadhil check``: the preflight before the first closed-loop run on a rig."""
+    p = subparsers.add_parser(
+        "check",
+        help="preflight a rig: nodes, rates, E2E, drive states; --jog: signs, gap, preload",
+        description=__doc__.split("\n\n")[0] if __doc__ else None,
+    )
+    add_bus_arguments(p)
+    p.add_argument("--scenario", default="paper", help="packaged scenario name or TOML file")
+    p.add_argument("--dbc", help="CAN database (default: the packaged dadhil.dbc)")
+    p.add_argument(
+        "--listen-s",
+        type=number(0.1, 60),
+        default=2.0,
+        metavar="S",
+        help="passive listen time (default 2)",
+    )
+    p.add_argument("--json", type=Path, metavar="OUT.json", help="write every figure here")
+    jog = p.add_argument_group("jog (sends commands: the rig moves)")
+    jog.add_argument(
+        "--jog", action="store_true", help="act as the controller: signs, backlash gap, preload"
+    )
+    jog.add_argument(
+        "--torque-limit",
+        type=number(0, lo_open=True),
+        metavar="NM",
+        help="largest drive torque of the jog (motor side), at most the scenario's drive limit",
+    )
+    jog.add_argument(
+        "--envelope-rad",
+        type=number(0, lo_open=True),
+        metavar="RAD",
+        help="stop at once when the load leaves this band around its start angle",
+    )
+    p.set_defaults(func=cmd_check)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m dadhil.app.check ...``: ``dadhil check`` before the CLI has it."""
+    parser = OneLineParser(prog="dadhil")
+    add_check_command(parser.add_subparsers(dest="command", parser_class=OneLineParser))
+    args = parser.parse_args(["check", *(sys.argv[1:] if argv is None else argv)])
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="dadhil: %(message)s")
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except DadhilError as exc:
+        print(f"dadhil: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())
