@@ -83,11 +83,20 @@ class PlantConfig:
 
 @dataclass(frozen=True)
 class DriveConfig:
-    """What the drive firmware enforces whatever it is commanded (motor side)."""
+    """What the drive firmware enforces whatever it is commanded (motor side), and its protocol.
+
+    ``profile``: ``dadhil`` (our DBC with E2E, ``dbc/dadhil.dbc``) or ``odrive``
+    (ODrive CAN Simple 0.6, ``dbc/odrive-cansimple.dbc``, drive 1 and drive 2 at
+    the node IDs ``odrive_node1`` / ``odrive_node2``); the load encoder is our
+    ENC_POS node with either.
+    """
 
     current_lag_s: float = _num(5e-4, 0.0, 0.1)
     torque_limit_nm: float = _pos(0.5)
     slew_limit_nm_s: float = _pos(2000.0)
+    profile: str = field(default="dadhil", metadata=_choices("dadhil", "odrive"))
+    odrive_node1: int = field(default=1, metadata=_rng(0, 63))
+    odrive_node2: int = field(default=2, metadata=_rng(0, 63))
 
 
 @dataclass(frozen=True)
@@ -333,6 +342,15 @@ class Scenario:
         _check_consistency(scenario)
         return scenario
 
+    def with_drive(self, **changes: Any) -> Scenario:
+        """A copy with ``[drive]`` fields replaced (validated like a file)."""
+        merged = {**_as_table(self.drive), **changes}
+        scenario = dataclasses.replace(
+            self, drive=_build(DriveConfig, merged, self.source, "drive")
+        )
+        _check_consistency(scenario)
+        return scenario
+
     def with_emulator(self, **changes: Any) -> Scenario:
         """A copy with ``[emulator]`` fields replaced (validated like a file)."""
         merged = {**_as_table(self.emulator), **changes}
@@ -537,6 +555,13 @@ def load_scenario(name_or_path: str) -> Scenario:
 
 def _check_consistency(s: Scenario) -> None:
     """Cross-field rules no single field can state."""
+    if s.drive.profile == "odrive" and s.drive.odrive_node1 == s.drive.odrive_node2:
+        raise ConfigError(
+            f"{s.source}: drive.odrive_node2 = {s.drive.odrive_node2}: the two drives need "
+            "different ODrive node IDs",
+            key="drive.odrive_node2",
+            value=s.drive.odrive_node2,
+        )
     c = s.controller
     ref = s.reference
     reach = abs(ref.offset_rad) + (abs(ref.amplitude_rad) if ref.kind != "constant" else 0.0)

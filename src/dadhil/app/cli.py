@@ -295,7 +295,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from dadhil.node.supervisor import can_filters
     from dadhil.protocol.codec import Codec
 
-    kwargs = {"can_filters": can_filters(Codec.load()), **_controller_bus_kwargs(args)}
+    kwargs = {"can_filters": can_filters(Codec.load(), scenario), **_controller_bus_kwargs(args)}
     bus = open_bus(args.interface, args.channel, args.bitrate, **kwargs)
     with contextlib.ExitStack() as stack:
         telemetry = None

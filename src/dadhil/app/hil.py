@@ -315,7 +315,7 @@ def run_hil(opts: HilOptions) -> HilResult:
         scenario_file = work / "scenario.toml"
         scenario_file.write_text(dump_scenario(scenario))
         env = dict(os.environ)
-        bus_kwargs = {"can_filters": can_filters(Codec.load()), **opts.bus_kwargs}
+        bus_kwargs = {"can_filters": can_filters(Codec.load(), scenario), **opts.bus_kwargs}
         if opts.interface is None:
             interface, channel = "unixcan", "hil"
             # A Unix socket path has at most 107 bytes: keep the bus directory short.

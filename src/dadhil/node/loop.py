@@ -269,7 +269,7 @@ class ControlLoop:
         clock = time.perf_counter
         # Only our IDs reach recv: in the kernel on SocketCAN, in python-can elsewhere
         # (the shells also pass them at open, before anything can queue up).
-        filters = cast("can.typechecking.CanFilters", self.supervisor.rx.can_filters())
+        filters = cast("can.typechecking.CanFilters", self.supervisor.scenario_can_filters)
         self.bus.set_filters(filters)
         self._drain()
         self._wall_offset = time.time() - clock()

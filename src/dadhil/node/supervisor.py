@@ -54,6 +54,7 @@ from typing import Any, NamedTuple
 from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
 from dadhil.node.limits import LimitRule, SensorCheck
+from dadhil.protocol import odrive
 from dadhil.protocol.codec import (
     Codec,
     ControllerState,
@@ -206,13 +207,24 @@ _WIRE_MODE = {mode: int(mode) for mode in DriveMode}
 BUSY_ENCODER_LIMIT_S = 0.05
 
 
-def can_filters(codec: Codec) -> list[dict[str, Any]]:
+def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str, Any]]:
     """python-can ``can_filters`` passing exactly what the node reads (its CTRL receiver).
 
     Give them when the bus is opened (in the kernel on SocketCAN): a busy bus
-    would otherwise fill the node's receive queue before its first cycle.
+    would otherwise fill the node's receive queue before its first cycle. With
+    the ``odrive`` drive profile, the two axes' heartbeats too.
     """
-    return codec.receiver("CTRL").can_filters()
+    filters = codec.receiver("CTRL").can_filters()
+    if scenario is not None and scenario.drive.profile == "odrive":
+        for node in (scenario.drive.odrive_node1, scenario.drive.odrive_node2):
+            fid = odrive.frame_id(node, odrive.OdriveCmd.HEARTBEAT)
+            filters.append({"can_id": fid, "can_mask": 0x7FF, "extended": False})
+    return filters
+
+
+def _odrive_torque(tau: float, _mode: int) -> bytes:
+    """Set_Input_Torque: the ODrive's command (its mode is set by Set_Axis_State)."""
+    return odrive.set_input_torque(tau)
 
 
 class _Pending:
@@ -266,16 +278,38 @@ class Supervisor:
         self.rx = codec.receiver("CTRL", max_counter_jump=scenario.protocol.max_counter_jump)
         self._unpack_enc = self.rx.unpacker("ENC_POS")
         self._enc_counter = codec.counter_reader("ENC_POS")
-        self._pack1 = codec.encoder("DRV1_CMD", saturate=True).pack
-        self._pack2 = codec.encoder("DRV2_CMD", saturate=True).pack
         self._hb = codec.encoder("CTRL_HEARTBEAT")
         self._estop = codec.encoder("ESTOP")
-        self.cmd_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
         self._enc_id = codec.frame_id("ENC_POS")
+        self.scenario_can_filters = can_filters(codec, scenario)
+        # The drive profile (docs/design.md §4.7): what the commands, the drives'
+        # reports and the arming look like on the bus; nothing else depends on it.
+        self.profile = scenario.drive.profile
+        self.axis_error = [0, 0]  # the ODrive axes' latched error bits
+        self._requested: list[DriveMode | None] = [None, None]  # the mode asked of each axis
+        if self.profile == "odrive":
+            nodes = (scenario.drive.odrive_node1, scenario.drive.odrive_node2)
+            self.odrive_nodes = nodes
+            self._pack1 = self._pack2 = _odrive_torque
+            self.cmd_ids = tuple(
+                odrive.frame_id(n, odrive.OdriveCmd.SET_INPUT_TORQUE) for n in nodes
+            )
+            status = {
+                odrive.frame_id(nodes[0], odrive.OdriveCmd.HEARTBEAT): self._axis1,
+                odrive.frame_id(nodes[1], odrive.OdriveCmd.HEARTBEAT): self._axis2,
+            }
+        else:
+            self.odrive_nodes = (0, 0)
+            self._pack1 = codec.encoder("DRV1_CMD", saturate=True).pack
+            self._pack2 = codec.encoder("DRV2_CMD", saturate=True).pack
+            self.cmd_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
+            status = {
+                codec.frame_id("DRV1_STATUS"): self._status1,
+                codec.frame_id("DRV2_STATUS"): self._status2,
+            }
         self._dispatch = {
             self._enc_id: self._encoder_frame,
-            codec.frame_id("DRV1_STATUS"): self._status1,
-            codec.frame_id("DRV2_STATUS"): self._status2,
+            **status,
             codec.frame_id("ESTOP"): self._estop_frame,
         }
         self._ramp_cycles = max(1, round(options.ramp_s / self.period))
@@ -595,6 +629,40 @@ class Supervisor:
                 t, SafeCause.DRIVE_FAULT, f"DRV{index + 1} FAULT ({fault_names(fault)})"
             )
 
+    def _axis1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
+        self._axis(t, 0, data)
+
+    def _axis2(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
+        self._axis(t, 1, data)
+
+    def _axis(self, t: float, index: int, data: bytes | bytearray) -> None:
+        """An ODrive Heartbeat: an axis error is a drive FAULT; CLOSED_LOOP_CONTROL is ARMED."""
+        name = f"DRV{index + 1} Heartbeat"
+        try:
+            beat = odrive.parse_heartbeat(bytes(data))
+        except FrameError as exc:
+            self._reject(t, name, exc)
+            return
+        self.axis_error[index] = beat.axis_error
+        if beat.axis_error:
+            state = DriveState.FAULT
+        elif beat.axis_state is odrive.AxisState.CLOSED_LOOP_CONTROL:
+            state = DriveState.ARMED
+        elif beat.axis_state is odrive.AxisState.IDLE:
+            state = DriveState.IDLE
+        else:  # startup, calibration: not ready yet
+            state = DriveState.BOOT
+        self.drive_state[index] = state
+        self.drive_seen[index] = True
+        if state is DriveState.FAULT and self.phase in (Phase.READY, Phase.RUNNING):
+            names = odrive.AxisError(beat.axis_error).name or f"0x{beat.axis_error:x}"
+            self._enter_safe(
+                t,
+                SafeCause.DRIVE_FAULT,
+                f"DRV{index + 1} (ODrive node {self.odrive_nodes[index]}) axis error "
+                f"0x{beat.axis_error:x} ({names})",
+            )
+
     def _estop_frame(
         self, t: float, data: bytes | bytearray, _bus_time: float | None = None
     ) -> None:
@@ -764,6 +832,43 @@ class Supervisor:
             Frame(ids[1], self._pack2(tau2, wire[mode2])),
         )
         self._held = (tau1, tau2, mode1, mode2)
+        if self.profile == "odrive":
+            for index, mode in ((0, mode1), (1, mode2)):
+                if mode is not self._requested[index]:
+                    self._request_axis(index, mode)
+
+    def _request_axis(self, index: int, mode: DriveMode) -> None:
+        """ODrive: torque mode is the controller mode and the closed-loop state, asked once
+        (and again with each heartbeat until the axis reports it); DISABLE is IDLE."""
+        node = self.odrive_nodes[index]
+        frames = self._p.frames
+        if mode is DriveMode.TORQUE:
+            frames.append(
+                Frame(
+                    odrive.frame_id(node, odrive.OdriveCmd.SET_CONTROLLER_MODE),
+                    odrive.set_controller_mode(
+                        odrive.ControlMode.TORQUE_CONTROL, odrive.InputMode.PASSTHROUGH
+                    ),
+                )
+            )
+            state = odrive.AxisState.CLOSED_LOOP_CONTROL
+        else:
+            state = odrive.AxisState.IDLE
+        frames.append(
+            Frame(
+                odrive.frame_id(node, odrive.OdriveCmd.SET_AXIS_STATE),
+                odrive.set_axis_state(state),
+            )
+        )
+        self._requested[index] = mode
+
+    def _axis_requests_again(self) -> None:
+        """With each heartbeat: ask an axis again that does not report what it was asked."""
+        for index in (0, 1):
+            want = self._requested[index]
+            state = self.drive_state[index]
+            if want is not None and (want is DriveMode.TORQUE) != (state is DriveState.ARMED):
+                self._request_axis(index, want)
 
     def _hold(self) -> None:
         """The last commands again (fresh counters): a period without a control step."""
@@ -774,6 +879,8 @@ class Supervisor:
             Frame(self._hb.frame_id, self._hb.pack(int(HEARTBEAT_STATE[self.phase])))
         )
         self._last_hb = t
+        if self.profile == "odrive":
+            self._axis_requests_again()
 
     def _set_phase(self, t: float, phase: Phase) -> None:
         if phase is self.phase:
@@ -799,6 +906,10 @@ class Supervisor:
 
     def _disarm(self, t: float) -> None:
         self._commands(0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
+        if self.profile == "odrive":  # IDLE again with every disarm, not only the first
+            for index in (0, 1):
+                if self.drive_state[index] is DriveState.ARMED:
+                    self._request_axis(index, DriveMode.DISABLE)
         self._p.frames.append(Frame(self._hb.frame_id, self._hb.pack(int(ControllerState.FAULT))))
         self._last_disarm = t
 
@@ -817,6 +928,10 @@ class Supervisor:
                 )
                 data = self._estop.pack(int(Node.CTRL), int(self.estop_reason))
                 self._p.frames.append(Frame(self._estop.frame_id, data))
+                if self.profile == "odrive":  # the axes' own Estop (latches an error)
+                    for node in self.odrive_nodes:
+                        fid = odrive.frame_id(node, odrive.OdriveCmd.ESTOP)
+                        self._p.frames.append(Frame(fid, odrive.estop()))
                 self.estop_sent = True
             self.done = True
 
