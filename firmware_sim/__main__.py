@@ -3,6 +3,7 @@
     python -m firmware_sim -i unixcan -c bench0 --scenario paper
     python -m firmware_sim -i socketcan -c vcan0 --timing lockstep --duration 10
     python -m firmware_sim -i unixcan -c bench0 --fault drop:message=ENC_POS,probability=0.01
+    python -m firmware_sim -i unixcan -c bench0 --profile odrive --odrive-nodes 1,2
 
 The bus and host options are the controller's, from :mod:`dadhil.bus.shell`:
 python-can's ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``,
@@ -10,6 +11,10 @@ python-can's ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``,
 decides), ``--rt-priority N`` and ``--cpu N`` (applied in realtime timing
 only, with a warning where not permitted). ``--fault KIND:key=value,...``
 takes the fields of a ``[[fault]]`` table and adds to the scenario's faults.
+``--profile odrive`` makes the two drives ODrive axes speaking CAN Simple 0.6
+(nodes ``--odrive-nodes``, default 1,2; the encoder stays the DBC's ENC_POS),
+released when both axes are in closed loop (``--release`` defaults to
+``armed`` then; ``running`` is refused): see :mod:`firmware_sim.emulator`.
 The emulator runs until SIGINT or SIGTERM, or for ``--duration`` seconds of
 plant time; then it prints a summary on stdout (and writes it as JSON with
 ``--json PATH``: :meth:`~firmware_sim.summary.EmulatorSummary.to_dict`),
@@ -54,7 +59,14 @@ from dadhil.bus.shell import (
 from dadhil.config import Scenario, fault_help, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 from dadhil.protocol.codec import Codec
-from firmware_sim.emulator import RELEASE_MODES, Emulator
+from firmware_sim.emulator import (
+    DEFAULT_ODRIVE_NODES,
+    PROFILES,
+    RELEASE_MODES,
+    Emulator,
+    check_profile,
+    default_release,
+)
 from firmware_sim.faults import plan_faults
 from firmware_sim.summary import format_summary
 
@@ -63,12 +75,24 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 log = logging.getLogger("firmware_sim")
 
 
+class _EmulatorParser(OneLineParser):
+    """The emulator's parser: ``--release`` left out is the profile's default release."""
+
+    def parse_known_args(self, *args: Any, **kwargs: Any) -> Any:
+        # parse_args ends here too; typeshed's overloads are the base class's.
+        parsed, rest = super().parse_known_args(*args, **kwargs)
+        if getattr(parsed, "release", "") is None:
+            parsed.release = default_release(parsed.profile)
+        return parsed, rest
+
+
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     """The argument parser of the emulator (``prog`` names it in messages and help)."""
-    parser = OneLineParser(
+    parser = _EmulatorParser(
         prog=prog or "python -m firmware_sim",
         description="Firmware emulator: the ENC, DRV1 and DRV2 nodes and the backlash plant "
-        "on a CAN bus, speaking the dadhil DBC.",
+        "on a CAN bus, speaking the dadhil DBC (or, with --profile odrive, two ODrive "
+        "axes speaking CAN Simple 0.6 and the DBC's encoder).",
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog=fault_help(),
     )
@@ -101,11 +125,24 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         help="random seed (default: the scenario's)",
     )
     run.add_argument(
+        "--profile",
+        choices=PROFILES,
+        default="dadhil",
+        help="what the two drives speak: the dadhil DBC (default) or ODrive CAN Simple 0.6",
+    )
+    run.add_argument(
+        "--odrive-nodes",
+        type=_node_pair,
+        default=DEFAULT_ODRIVE_NODES,
+        metavar="N1,N2",
+        help="--profile odrive: CAN Simple node IDs of drive 1 and drive 2 (default 1,2)",
+    )
+    run.add_argument(
         "--release",
         choices=RELEASE_MODES,
-        default="running",
         help="when the rig's brake lets the pendulum go: on the controller's RUNNING "
-        "heartbeat (default), when a drive is first armed, or at start",
+        "heartbeat (default), when a drive is first armed (--profile odrive: when both "
+        "axes are in CLOSED_LOOP_CONTROL; its default, running is refused), or at start",
     )
     run.add_argument(
         "--preload",
@@ -138,6 +175,17 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+def _node_pair(text: str) -> tuple[int, int]:
+    parts = text.split(",")
+    try:
+        first, second = (int(part, 0) for part in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected two node IDs, N1,N2 (e.g. 1,2)"
+        ) from None
+    return first, second
+
+
 def _configure_logging(level: str) -> None:
     logging.basicConfig(
         level=logging.WARNING, stream=sys.stderr, format="%(name)s %(levelname)s: %(message)s"
@@ -157,9 +205,16 @@ def _scenario(args: argparse.Namespace, codec: Codec) -> Scenario:
     return dataclasses.replace(scenario, **changes)
 
 
-def _check_numbers(args: argparse.Namespace, scenario: Scenario) -> None:
+def _check_options(args: argparse.Namespace, scenario: Scenario, codec: Codec) -> None:
     if not 0 <= args.spin_us < 1e6 / scenario.loop.rate_hz:
         raise ConfigError(f"--spin-us {args.spin_us}: expected 0 <= US < one encoder period")
+    check_profile(
+        args.profile,
+        release=args.release,
+        odrive_nodes=args.odrive_nodes,
+        faults=scenario.faults,
+        codec=codec,
+    )
     limit = scenario.drive.torque_limit_nm
     if args.preload is not None and not 0 <= args.preload <= limit:
         raise ConfigError(
@@ -175,7 +230,7 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
     try:
         codec = Codec.load(args.dbc)
         scenario = _scenario(args, codec)
-        _check_numbers(args, scenario)
+        _check_options(args, scenario, codec)
         bus = open_bus(args.interface, args.channel, args.bitrate, **bus_kwargs(args.bus_kwargs))
     except DadhilError as exc:
         print(f"{parser.prog}: error: {exc}", file=sys.stderr)
@@ -200,6 +255,8 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
             spin_s=args.spin_us * 1e-6,
             wake_fd=wake_r,
             miswired=tuple(args.miswire_drive),
+            profile=args.profile,
+            odrive_nodes=args.odrive_nodes,
         )
         if main_thread:
             restore = install_stop_handlers(emulator.stop)

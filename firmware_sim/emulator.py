@@ -43,7 +43,9 @@ Start fixture (release)
       RUNNING. This is the controller's announcement that its run starts
       (``dadhil.node.loop`` arms the drives, ramps the preload in against the
       brake, then sends it), so scenario time 0 is its first running cycle;
-    * ``release="armed"``: the first instant a drive is ARMED;
+    * ``release="armed"``: the first instant a drive is ARMED (``odrive``
+      profile: the first instant *both* axes are in CLOSED_LOOP_CONTROL, see
+      below; its default, since CAN Simple has no controller heartbeat);
     * ``release="start"``: at t = 0; the plant runs through the boot, unpowered.
 
     The held state is the offline simulation's initial state: preloaded with
@@ -101,6 +103,40 @@ Lockstep mode (exact, for tests and offline-equal runs)
     the boot); faults that suppress ENC_POS need a client that answers
     a missing frame after a timeout of its own.
 
+Drive profiles (``profile``)
+    ``"dadhil"`` (the default): the drives are DRV1 / DRV2 of the DBC, as
+    above. ``"odrive"``: the two drives are ODrive axes speaking CAN Simple
+    0.6 (:mod:`dadhil.protocol.odrive`), modelled by
+    :class:`firmware_sim.odrive.OdriveAxis`; drive 1 is node
+    ``odrive_nodes[0]`` (default 1), drive 2 node ``odrive_nodes[1]``
+    (default 2). The load encoder stays the DBC's ENC_POS node at the loop
+    rate (with its E2E protection); DRVx_STATUS is not sent, and no DBC
+    frame is received (DRVx_CMD, CTRL_HEARTBEAT and the DBC's ESTOP are
+    counted as ignored, as is every ID of another node). Frames addressed
+    to the two nodes go to their axis: Set_Axis_State, Set_Controller_Mode,
+    Set_Input_Torque, Clear_Errors and Estop act; other commands are counted
+    by the axis (``unknown``). The torque an axis outputs (:attr:`OdriveAxis.output`,
+    N m, motor side, positive pushes its own motor forward, as a DRVx_CMD
+    torque) goes through the same clamp, slew limit and lag of the plant as
+    a native drive's. Each axis sends its Heartbeat (100 ms) and
+    Get_Encoder_Estimates (10 ms: its rotor's angle in turns and speed in
+    turns/s, ``N * theta_i / 2 pi`` in the motor's own sense, so mirrored for
+    motor 2) on its own grid from t = 0; its watchdog (the scenario's
+    ``emulator.command_watchdog_s``, 50 ms) runs in plant time. In lockstep
+    a *pair* is one Set_Input_Torque frame for each node, valid or not (a
+    NaN torque ticks the clock but never feeds the watchdog), so a client
+    answers every ENC_POS with two Set_Input_Torque frames, zero torque
+    while an axis is not in closed loop (ignored and counted); the arming
+    frames (Set_Controller_Mode TORQUE_CONTROL / PASSTHROUGH, Set_Axis_State
+    CLOSED_LOOP_CONTROL) go before the torques of the same period. The
+    release: CAN Simple has no controller heartbeat, so ``"running"`` is
+    refused and ``"armed"`` (the profile's default) lets go the first
+    instant both axes are in CLOSED_LOOP_CONTROL: a controller arms both
+    (each starts at zero torque), then streams its torques. Fault injection
+    is limited to what the profile has: frame faults on ENC_POS, bus
+    silence, encoder and backlash faults (no ``drive_fault``, no faults on
+    DBC drive messages). :func:`check_profile` says what is refused.
+
 Faulty rigs (``miswired``)
     A drive named in ``miswired`` (``--miswire-drive N``) is wired with the
     wrong sign: the plant gets the opposite of the torque that drive applies,
@@ -145,7 +181,9 @@ import numpy as np
 
 from dadhil.bus.shell import lower_timer_slack
 from dadhil.bus.timing import summary_us
-from dadhil.config import Scenario
+from dadhil.config import FaultConfig, Scenario
+from dadhil.errors import ConfigError
+from dadhil.protocol import odrive as od
 from dadhil.protocol.codec import (
     Codec,
     ControllerState,
@@ -156,8 +194,10 @@ from dadhil.protocol.codec import (
     Node,
 )
 from dadhil.protocol.encoder import TWO_PI, quantize
+from dadhil.protocol.odrive import AxisState, OdriveCmd
 from firmware_sim.drive import DriveFirmware, DriveTiming, Transition
 from firmware_sim.faults import EMULATOR_RECEIVES, EMULATOR_SENDS, FaultPlan
+from firmware_sim.odrive import OdriveAxis, OdriveTiming, OdriveTransition
 from firmware_sim.plant import (
     P,
     PeriodStepper,
@@ -167,6 +207,8 @@ from firmware_sim.plant import (
     plant_params,
 )
 from firmware_sim.summary import (
+    AXIS_TRIP_CAUSES,
+    AxisReport,
     DriveReport,
     EmulatorSummary,
     LagStats,
@@ -178,19 +220,37 @@ from firmware_sim.summary import (
 )
 
 __all__ = [
+    "DEFAULT_ODRIVE_NODES",
+    "PROFILES",
     "RELEASE_MODES",
     "VELOCITY_WINDOW_S",
     "Emulator",
     "EmulatorSummary",
     "Outgoing",
     "Rig",
+    "check_profile",
     "default_preload",
+    "default_release",
     "load_torque",
 ]
 
 log = logging.getLogger("firmware_sim")
 
 RELEASE_MODES = ("running", "armed", "start")
+PROFILES = ("dadhil", "odrive")
+"""What the two drives speak: the dadhil DBC, or ODrive CAN Simple 0.6."""
+DEFAULT_ODRIVE_NODES = (1, 2)
+"""CAN Simple node IDs of drive 1 and drive 2 with ``profile="odrive"``."""
+ODRIVE_RECEIVES = (
+    OdriveCmd.SET_AXIS_STATE,
+    OdriveCmd.SET_CONTROLLER_MODE,
+    OdriveCmd.SET_INPUT_TORQUE,
+    OdriveCmd.CLEAR_ERRORS,
+    OdriveCmd.ESTOP,
+)
+"""The CAN Simple commands an emulated axis acts on."""
+ODRIVE_SENDS = (OdriveCmd.HEARTBEAT, OdriveCmd.GET_ENCODER_ESTIMATES)
+"""The cyclic CAN Simple messages each emulated axis sends."""
 VELOCITY_WINDOW_S = 0.004
 """Window of the encoder node's velocity estimate (position difference over it)."""
 
@@ -207,6 +267,68 @@ def default_preload(scenario: Scenario) -> float:
 def load_torque(scenario: Scenario, s: float) -> float:
     """External load torque (load side, N m) at scenario time ``s``."""
     return scenario.load_torque_nm(s)
+
+
+def default_release(profile: str) -> str:
+    """The release of a profile: the RUNNING heartbeat (dadhil), both axes armed (odrive)."""
+    return "armed" if profile == "odrive" else "running"
+
+
+def odrive_frame_name(node_id: int, cmd: OdriveCmd) -> str:
+    """Name of an emulated axis' frame in the counts: ``Axis1_Heartbeat`` (node 1)."""
+    return f"Axis{node_id}_{od.MESSAGE_NAMES[cmd]}"
+
+
+def check_profile(
+    profile: str,
+    *,
+    release: str,
+    odrive_nodes: tuple[int, ...] = DEFAULT_ODRIVE_NODES,
+    faults: tuple[FaultConfig, ...] = (),
+    codec: Codec | None = None,
+) -> None:
+    """Refuse what a drive profile cannot do, with one line naming the option.
+
+    Raises:
+        ConfigError: an unknown profile; with ``odrive``: not two distinct node
+            IDs 0..63, a node whose 32 IDs hold a message of ``codec``'s DBC,
+            the ``running`` release (no controller heartbeat in CAN Simple), a
+            ``drive_fault`` or a frame fault on a message other than ENC_POS.
+    """
+    if profile not in PROFILES:
+        raise ConfigError(f"profile {profile!r}: expected one of {', '.join(PROFILES)}")
+    if profile != "odrive":
+        return
+    nodes = tuple(odrive_nodes)
+    if len(nodes) != 2 or nodes[0] == nodes[1]:
+        raise ConfigError(f"--odrive-nodes {nodes!r}: expected two distinct node IDs")
+    for node in nodes:
+        if not 0 <= node <= od.MAX_NODE_ID:
+            raise ConfigError(f"--odrive-nodes: node {node} out of range 0..{od.MAX_NODE_ID}")
+        if codec is None:
+            continue
+        lo, hi = od.frame_id(node, 0), od.frame_id(node, 0x1F)
+        clash = [name for name in codec.messages if lo <= codec.frame_id(name) <= hi]
+        if clash:
+            raise ConfigError(
+                f"--odrive-nodes: node {node} uses IDs 0x{lo:03X}..0x{hi:03X}, which hold "
+                f"{', '.join(clash)} of the DBC"
+            )
+    if release == "running":
+        raise ConfigError(
+            "release 'running' waits for a CTRL_HEARTBEAT, which the odrive profile does not "
+            "have: use armed (both axes in closed loop) or start"
+        )
+    for fault in faults:
+        if fault.kind == "drive_fault":
+            raise ConfigError(
+                "fault drive_fault: the odrive profile has no dadhil drive firmware to inject into"
+            )
+        if fault.message and fault.message != "ENC_POS":
+            raise ConfigError(
+                f"fault {fault.kind} on {fault.message}: with the odrive profile the emulator "
+                "sends and receives no DBC message but ENC_POS"
+            )
 
 
 @dataclass(frozen=True)
@@ -247,12 +369,20 @@ class Rig:
         codec: Codec,
         *,
         lockstep: bool,
-        release: str = "running",
+        release: str | None = None,
         preload_nm: float | None = None,
         miswired: tuple[int, ...] = (),
+        profile: str = "dadhil",
+        odrive_nodes: tuple[int, ...] = DEFAULT_ODRIVE_NODES,
     ) -> None:
+        if release is None:
+            release = default_release(profile)
         if release not in RELEASE_MODES:
             raise ValueError(f"release must be one of {RELEASE_MODES}, not {release!r}")
+        check_profile(
+            profile, release=release, odrive_nodes=odrive_nodes, faults=scenario.faults, codec=codec
+        )
+        self.profile = profile
         self.scenario = scenario
         self.lockstep = lockstep
         em = scenario.emulator
@@ -277,6 +407,9 @@ class Rig:
         # what the drives do once disabled is not the controller's tracking.
         self._crossings_at_end: tuple[int, int] | None = None
         self.stepper: PeriodStepper | None = None
+        if lockstep and self.j_release is not None:
+            # Released at t = 0: the lockstep plant runs from the first period on.
+            self.stepper = PeriodStepper(self.x, self.p, self.period, scenario.loop.command_delay_s)
         pr = scenario.protocol
         timing = DriveTiming(
             em.boot_delay_s,
@@ -285,15 +418,39 @@ class Rig:
             e2e_burst=pr.e2e_burst,
             e2e_window_s=pr.e2e_window_s,
         )
-        self.drives = (DriveFirmware("DRV1", timing), DriveFirmware("DRV2", timing))
+        odrive = profile == "odrive"
+        # The two torque sources the plant sees: dadhil's drive firmware, or ODrive
+        # axes whose watchdog is the scenario's command watchdog.
+        self._actuators: tuple[DriveFirmware | OdriveAxis, DriveFirmware | OdriveAxis]
+        self.drives: tuple[DriveFirmware, ...] = ()
+        self.axes: tuple[OdriveAxis, ...] = ()
+        if odrive:
+            axis_timing = OdriveTiming(watchdog_timeout_s=em.command_watchdog_s)
+            axis1, axis2 = (OdriveAxis(node, axis_timing) for node in odrive_nodes)
+            self.axes = self._actuators = (axis1, axis2)
+        else:
+            drive1, drive2 = DriveFirmware("DRV1", timing), DriveFirmware("DRV2", timing)
+            self.drives = self._actuators = (drive1, drive2)
+        self._axis_index = {axis.node_id: i for i, axis in enumerate(self.axes)}
+        self._axis_rx = {od.frame_id(a.node_id, cmd) for a in self.axes for cmd in ODRIVE_RECEIVES}
+        self._axis_trips = [dict.fromkeys(AXIS_TRIP_CAUSES, 0) for _ in self.axes]
+        self.axis_transitions: list[OdriveTransition] = []
         self.receiver = codec.receiver(
             messages=EMULATOR_RECEIVES, max_counter_jump=scenario.protocol.max_counter_jump
         )
-        self._rx_ids = {codec.frame_id(name): name for name in EMULATOR_RECEIVES}
+        self._rx_ids = {} if odrive else {codec.frame_id(n): n for n in EMULATOR_RECEIVES}
         self._pair_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
-        self._drive_of = {"DRV1_CMD": self.drives[0], "DRV2_CMD": self.drives[1]}
+        self._drive_of = dict(zip(("DRV1_CMD", "DRV2_CMD"), self.drives, strict=False))
         self._tx = {name: codec.encoder(name, saturate=True) for name in EMULATOR_SENDS}
         self._tx_ids = {name: codec.frame_id(name) for name in EMULATOR_SENDS}
+        sends: tuple[str, ...] = ("ENC_POS",) if odrive else EMULATOR_SENDS
+        self._axis_names = [
+            {int(cmd): odrive_frame_name(a.node_id, cmd) for cmd in ODRIVE_SENDS} for a in self.axes
+        ]
+        for a, names in zip(self.axes, self._axis_names, strict=True):
+            for cmd, name in names.items():
+                self._tx_ids[name] = od.frame_id(a.node_id, cmd)
+        sends += tuple(name for names in self._axis_names for name in names.values())
         self._crc_byte = {name: codec.message(name).crc_byte for name in codec.messages}
         self._e2e_timeout = {
             "DRV1_CMD": em.command_watchdog_s,
@@ -325,7 +482,7 @@ class Rig:
         self.pair = [False, False]
         self.transitions: list[Transition] = []
         self.log_lines: list[tuple[int, str]] = []
-        self.sent: dict[str, int] = dict.fromkeys(EMULATOR_SENDS, 0)
+        self.sent: dict[str, int] = dict.fromkeys(sends, 0)
         self.ignored = 0
         self.rejections_logged: set[tuple[str, str]] = set()
 
@@ -353,15 +510,18 @@ class Rig:
 
     def receives(self, frame_id: int) -> bool:
         """Is ``frame_id`` one the emulator acts on (a command, the heartbeat, ESTOP)?"""
-        return frame_id in self._rx_ids
+        return frame_id in self._rx_ids or frame_id in self._axis_rx
 
     # ------------------------------------------------------------ frames in
 
     def receive(self, frame_id: int, data: bytes | bytearray) -> bool:
         """Handle one received frame at the current plant time.
 
-        Returns True when the frame has a DRVx_CMD ID (a lockstep tick), valid or not.
+        Returns True when the frame has a DRVx_CMD ID (a lockstep tick), valid or not;
+        with the odrive profile, a Set_Input_Torque ID of either node.
         """
+        if self.axes:
+            return self._receive_odrive(frame_id, bytes(data))
         name = self._rx_ids.get(frame_id)
         if name is None:
             self.ignored += 1
@@ -376,6 +536,20 @@ class Rig:
         )
         if payload is not None:
             self._deliver(name, frame_id, payload)
+        return is_pair
+
+    def _receive_odrive(self, frame_id: int, data: bytes) -> bool:
+        node, cmd = frame_id >> od.CMD_BITS, frame_id & 0x1F
+        index = self._axis_index.get(node) if frame_id <= 0x7FF else None
+        if index is None:
+            self.ignored += 1
+            return False
+        self._record_axis(index, self.axes[index].receive(self.t, cmd, data))
+        is_pair = cmd == OdriveCmd.SET_INPUT_TORQUE
+        if is_pair:
+            self.pair[index] = True
+        if not self.lockstep:
+            self._check_release()
         return is_pair
 
     def _apply_frame_faults(
@@ -475,7 +649,8 @@ class Rig:
         stepper = self.stepper
         if stepper is not None:
             pol1, pol2 = self.polarity
-            stepper.period(pol1 * self.drives[0].output, pol2 * self.drives[1].output, self.load)
+            drive1, drive2 = self._actuators
+            stepper.period(pol1 * drive1.output, pol2 * drive2.output, self.load)
             self._limits[0] |= int(self.x[S.LIMIT1])
             self._limits[1] |= int(self.x[S.LIMIT2])
         self.j += self.n_sub
@@ -500,13 +675,18 @@ class Rig:
         return out
 
     def next_send_j(self) -> int:
-        """Sub-step at which a delayed frame is due (realtime wakes up for it)."""
-        return self._outbox[0][0] if self._outbox else _FAR
+        """Sub-step at which a delayed frame (or an axis' cyclic frame) is due (realtime wakes)."""
+        nxt = self._outbox[0][0] if self._outbox else _FAR
+        for axis in self.axes:
+            deadline = axis.next_deadline()
+            if deadline != math.inf:
+                nxt = min(nxt, max(self.j + 1, math.ceil(deadline / self.dt - 1e-6)))
+        return nxt
 
     def _next_timer_j(self) -> int:
         nxt = _FAR
-        for drive in self.drives:
-            deadline = drive.next_deadline()
+        for timer in self._actuators:
+            deadline = timer.next_deadline()
             if deadline != math.inf:
                 nxt = min(nxt, math.ceil(deadline / self.dt - 1e-6))
         if self._inbox:
@@ -520,7 +700,8 @@ class Rig:
             return
         x = self.x
         pol1, pol2 = self.polarity
-        advance(x, self.p, pol1 * self.drives[0].output, pol2 * self.drives[1].output, self.load, n)
+        drive1, drive2 = self._actuators
+        advance(x, self.p, pol1 * drive1.output, pol2 * drive2.output, self.load, n)
         self._limits[0] |= int(x[S.LIMIT1])
         self._limits[1] |= int(x[S.LIMIT2])
 
@@ -529,6 +710,15 @@ class Rig:
         for drive in self.drives:
             if drive.next_deadline() <= t + 1e-9:
                 self._record(drive.tick(t))
+        for index, axis in enumerate(self.axes):
+            if axis.next_deadline() <= t + 1e-9:
+                self._record_axis(index, axis.tick(t))
+                if axis.due(t):
+                    pos, vel = self._motor_turns(index)
+                    for f in axis.frames(t, pos, vel):
+                        frame = self._emit(self._axis_names[index][f.arbitration_id & 0x1F], f.data)
+                        if frame is not None:
+                            out.append(frame)
         while self._inbox and self._inbox[0][0] <= self.j:
             _, _, frame_id, data = heapq.heappop(self._inbox)
             self._deliver(self._rx_ids[frame_id], frame_id, data)
@@ -544,7 +734,10 @@ class Rig:
         if self.release_mode == "running":
             if not self._release_asked:
                 return
-        elif not (self.drives[0].armed or self.drives[1].armed):
+        elif self.axes:
+            if not all(axis.closed_loop for axis in self.axes):
+                return
+        elif not any(drive.armed for drive in self.drives):
             return
         self.j_release = self.j
         if self.lockstep:
@@ -569,7 +762,35 @@ class Rig:
                 prev1, prev2 = self.stepper.applied
                 self.stepper.applied = (0.0, prev2) if tr.drive == "DRV1" else (prev1, 0.0)
 
+    def _record_axis(self, index: int, transitions: list[OdriveTransition]) -> None:
+        for tr in transitions:
+            if len(self.axis_transitions) < _MAX_TRANSITIONS:
+                self.axis_transitions.append(tr)
+            latched = tr.cause in self._axis_trips[index]
+            if latched:
+                self._axis_trips[index][tr.cause] += 1
+            self.log_lines.append((logging.WARNING if latched else logging.INFO, tr.describe()))
+            cut = tr.cause == "watchdog" and tr.old is AxisState.CLOSED_LOOP_CONTROL
+            if cut and self.stepper is not None:
+                # As for a native drive's watchdog: the output is cut now, not after
+                # the command delay that models the bus.
+                prev1, prev2 = self.stepper.applied
+                self.stepper.applied = (0.0, prev2) if index == 0 else (prev1, 0.0)
+
     # ------------------------------------------------------------ frames out
+
+    def _motor_turns(self, index: int) -> tuple[float, float]:
+        """Axis ``index``'s rotor angle [turns] and speed [turns/s] in the motor's own sense.
+
+        The plant's motor states are load side with the load's sign: the rotor turns
+        ``N`` times as far, and motor 2 is mounted mirrored. A miswired drive sees its
+        rotor in its own (wrong) sense, as its status does with the dadhil profile.
+        """
+        x = self.x
+        sign = self.polarity[index] * (1.0 if index == 0 else -1.0) * self.gear / TWO_PI
+        if index == 0:
+            return sign * float(x[S.THETA_M1]), sign * float(x[S.OMEGA_M1])
+        return sign * float(x[S.THETA_M2]), sign * float(x[S.OMEGA_M2])
 
     def _sample(self, s: float) -> list[Outgoing]:
         out: list[Outgoing] = []
@@ -590,7 +811,7 @@ class Rig:
         frame = self._transmit("ENC_POS", s, counts, velocity, int(status))
         if frame is not None:
             out.append(frame)
-        if self.j >= self._next_status_j:
+        if self.drives and self.j >= self._next_status_j:
             while self._next_status_j <= self.j:
                 self._next_status_j += self.status_every
             held = self.j_release is None
@@ -672,6 +893,22 @@ class Rig:
             # over the controller's run (until its heartbeat left RUNNING), else so far.
             gap_crossings_per_mesh=self._crossings_at_end
             or (int(self.x[S.CROSS1]), int(self.x[S.CROSS2])),
+            axes={
+                f"DRV{i + 1}": AxisReport(
+                    node_id=a.node_id,
+                    state=a.axis_state,
+                    axis_error=int(a.axis_error),
+                    control_mode=a.control_mode,
+                    input_mode=a.input_mode,
+                    accepted=a.stats.accepted,
+                    rejected=dict(a.stats.rejected),
+                    ignored=a.stats.ignored,
+                    unknown=a.stats.unknown,
+                    unsupported=a.stats.unsupported,
+                    trips=dict(self._axis_trips[i]),
+                )
+                for i, a in enumerate(self.axes)
+            },
         )
 
 
@@ -765,13 +1002,15 @@ class Emulator:
         bus: an open python-can bus (the caller shuts it down).
         timing: ``"realtime"`` or ``"lockstep"``.
         duration_s: stop after this much plant time (None: until :meth:`stop`).
-        release: start fixture, see the module docstring.
+        release: start fixture, see the module docstring (None: the profile's default).
         preload_nm: preload of the held initial state (None: the scenario's).
         spin_s: realtime hybrid wait: busy-poll this long before each deadline.
         send_timeout_s: how long a send may block on a full receiver
             (None: realtime 0, a CAN sender never waits for a slow reader;
             lockstep 5 s, a lockstep run must not lose frames).
         wake_fd: read end of the signal wake-up pipe (-1: none).
+        miswired: drives (1, 2) wired with the wrong sign.
+        profile, odrive_nodes: what the drives speak, see the module docstring.
     """
 
     def __init__(
@@ -782,12 +1021,14 @@ class Emulator:
         *,
         timing: str = "realtime",
         duration_s: float | None = None,
-        release: str = "running",
+        release: str | None = None,
         preload_nm: float | None = None,
         spin_s: float = 150e-6,
         send_timeout_s: float | None = None,
         wake_fd: int = -1,
         miswired: tuple[int, ...] = (),
+        profile: str = "dadhil",
+        odrive_nodes: tuple[int, ...] = DEFAULT_ODRIVE_NODES,
     ) -> None:
         if timing not in ("realtime", "lockstep"):
             raise ValueError(f"timing must be realtime or lockstep, not {timing!r}")
@@ -799,6 +1040,8 @@ class Emulator:
             release=release,
             preload_nm=preload_nm,
             miswired=miswired,
+            profile=profile,
+            odrive_nodes=odrive_nodes,
         )
         self.bus = bus
         self.scenario = scenario
@@ -875,15 +1118,20 @@ class Emulator:
         self._flush_log()
         cpu0 = _cpu_seconds()
         wall0 = time.monotonic()
+        armed = "when both axes are in closed loop" if self.rig.axes else "when armed"
+        drives = ", ".join(
+            f"DRV{i + 1} = ODrive node {a.node_id}" for i, a in enumerate(self.rig.axes)
+        )
         log.info(
-            "%s run: scenario %s, period %.6f s, %d plant sub-steps per period, release %s",
+            "%s run: scenario %s, period %.6f s, %d plant sub-steps per period, release %s%s",
             self.timing,
             self.scenario.name,
             self.rig.period,
             self.rig.n_sub,
-            {"running": "on the RUNNING heartbeat", "armed": "when armed", "start": "at start"}[
+            {"running": "on the RUNNING heartbeat", "armed": armed, "start": "at start"}[
                 self.rig.release_mode
             ],
+            f"; odrive profile: {drives}" if drives else "",
         )
         for line in self.rig.plan.describe():
             log.info("fault injection: %s", line)
@@ -1064,6 +1312,7 @@ class Emulator:
             cpu_s=self.cpu_s,
             cpu_fraction=self.cpu_s / self.wall_s if self.wall_s > 0 else None,
             realtime=realtime,
+            profile=self.rig.profile,
         )
 
 

@@ -12,17 +12,29 @@ Pure data: no clock, no bus, no files. ``from_dict`` checks the type of every
 value and raises one :class:`ValueError` naming the key path
 (``rejected.DRV1_CMD.crc``), as ``json.loads`` does for malformed text; it
 converts nothing, so a value read back is the value written.
+
+The drive profile: with ``odrive`` the two drives are ODrive axes, the JSON
+says ``"profile": "odrive"`` (after ``scenario``) and ``axes`` (after
+``gap_crossings_per_mesh``) holds an :class:`AxisReport` per drive (``DRV1``,
+``DRV2``), while ``drives``, ``watchdog_trips`` and ``fault_trips`` (dadhil's
+drive state machines) are empty. A dadhil-profile summary has neither key,
+so its JSON is what it was before profiles existed; ``from_dict`` reads a
+missing ``profile`` as ``"dadhil"`` and missing ``axes`` as none.
 """
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 from dadhil.protocol.codec import DriveState, fault_names
+from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode
 
 __all__ = [
+    "AXIS_TRIP_CAUSES",
+    "AxisReport",
     "DriveReport",
     "EmulatorSummary",
     "LagStats",
@@ -31,10 +43,12 @@ __all__ = [
     "RigCounts",
     "TransitionRecord",
     "WatchdogTrips",
+    "axis_error_names",
     "format_summary",
 ]
 
 _T = TypeVar("_T")
+_E = TypeVar("_E", bound=enum.IntEnum)
 
 
 # ---------------------------------------------------------------- reading JSON values
@@ -83,6 +97,17 @@ def _state(value: Any, path: str) -> DriveState:
     if not isinstance(value, str) or value not in DriveState.__members__:
         raise _bad(path, f"a drive state ({', '.join(DriveState.__members__)})", value)
     return DriveState[value]
+
+
+def _member(kind: type[_E]) -> Callable[[Any, str], _E]:
+    """A checker of an enum member written by its name (``"CLOSED_LOOP_CONTROL"``)."""
+
+    def read(value: Any, path: str) -> _E:
+        if not isinstance(value, str) or value not in kind.__members__:
+            raise _bad(path, f"a {kind.__name__} ({', '.join(kind.__members__)})", value)
+        return kind[value]
+
+    return read
 
 
 def _map(value: Any, path: str, item: Callable[[Any, str], _T]) -> dict[str, _T]:
@@ -173,6 +198,86 @@ class DriveReport:
     def from_dict(cls, d: Any, path: str = "") -> DriveReport:
         f = _Fields(d, path)
         return cls(f("state", _state), f("faults", _int))
+
+
+AXIS_TRIP_CAUSES = ("watchdog", "estop", "mode", "refused")
+"""Causes of an ODrive axis' error latches (:class:`firmware_sim.odrive.OdriveTransition`)."""
+
+
+def axis_error_names(bits: int) -> str:
+    """ODrive ``Axis_Error`` bits as ``"WATCHDOG_TIMER_EXPIRED|ESTOP_REQUESTED"`` (``"NONE"``)."""
+    names = [e.name for e in AxisError if e.name and e.value and bits & e.value == e.value]
+    rest = bits & ~sum(e.value for e in AxisError)
+    if rest:
+        names.append(f"0x{rest:X}")
+    return "|".join(names) or "NONE"
+
+
+@dataclass(frozen=True)
+class AxisReport:
+    """An ODrive axis at the end of the run (``profile = "odrive"``).
+
+    ``node_id`` is its CAN Simple node; ``state``, ``axis_error`` (the
+    Heartbeat's ``Axis_Error`` bits), ``control_mode`` and ``input_mode`` are
+    where it ended. ``accepted`` counts valid commands that acted, ``rejected``
+    garbage by reason (``DlcError``, ``SignalValueError``), ``ignored`` valid
+    commands with no effect (a torque while ``IDLE``), ``unknown`` commands the
+    model does not know and ``unsupported`` axis states it does not model
+    (:class:`firmware_sim.odrive.OdriveStats`). ``trips`` counts the error
+    latches by cause (:data:`AXIS_TRIP_CAUSES`; ``watchdog`` is the watchdog).
+    """
+
+    node_id: int
+    state: AxisState
+    axis_error: int
+    control_mode: ControlMode
+    input_mode: InputMode
+    accepted: int
+    rejected: Mapping[str, int]
+    ignored: int
+    unknown: int
+    unsupported: int
+    trips: Mapping[str, int]
+
+    @property
+    def watchdog_trips(self) -> int:
+        return self.trips.get("watchdog", 0)
+
+    @property
+    def error_names(self) -> str:
+        return axis_error_names(self.axis_error)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "node_id": self.node_id,
+            "state": self.state.name,
+            "axis_error": self.axis_error,
+            "control_mode": self.control_mode.name,
+            "input_mode": self.input_mode.name,
+            "accepted": self.accepted,
+            "rejected": dict(self.rejected),
+            "ignored": self.ignored,
+            "unknown": self.unknown,
+            "unsupported": self.unsupported,
+            "trips": dict(self.trips),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, path: str = "") -> AxisReport:
+        f = _Fields(d, path)
+        return cls(
+            node_id=f("node_id", _int),
+            state=f("state", _member(AxisState)),
+            axis_error=f("axis_error", _int),
+            control_mode=f("control_mode", _member(ControlMode)),
+            input_mode=f("input_mode", _member(InputMode)),
+            accepted=f("accepted", _int),
+            rejected=f("rejected", _counts),
+            ignored=f("ignored", _int),
+            unknown=f("unknown", _int),
+            unsupported=f("unsupported", _int),
+            trips=f("trips", _counts),
+        )
 
 
 @dataclass(frozen=True)
@@ -290,7 +395,8 @@ class RigCounts:
     ``faults_injected`` by kind, then message or target; ``transitions``: the
     first 1000 drive state changes. The truth plant's
     ``backlash_half_gap_rad`` at the end and ``gap_crossings_per_mesh`` (times
-    each mesh entered its gap) are what a controller cannot see.
+    each mesh entered its gap) are what a controller cannot see. ``axes``: the
+    ODrive axes by drive name (``profile = "odrive"``; empty otherwise).
     """
 
     plant_time_s: float
@@ -307,6 +413,7 @@ class RigCounts:
     transitions: tuple[TransitionRecord, ...]
     backlash_half_gap_rad: float
     gap_crossings_per_mesh: tuple[int, ...]
+    axes: Mapping[str, AxisReport] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -324,6 +431,7 @@ class RigCounts:
             "transitions": [tr.to_dict() for tr in self.transitions],
             "backlash_half_gap_rad": self.backlash_half_gap_rad,
             "gap_crossings_per_mesh": list(self.gap_crossings_per_mesh),
+            **({"axes": {name: a.to_dict() for name, a in self.axes.items()}} if self.axes else {}),
         }
 
     @classmethod
@@ -344,6 +452,7 @@ class RigCounts:
             transitions=f("transitions", _transitions),
             backlash_half_gap_rad=f("backlash_half_gap_rad", _num),
             gap_crossings_per_mesh=f("gap_crossings_per_mesh", _ints),
+            axes=f("axes", lambda v, p: _map(v, p, AxisReport.from_dict)) if "axes" in f.d else {},
         )
 
 
@@ -376,7 +485,8 @@ class EmulatorSummary:
     encoder period and ``plant_step_s`` the plant's sub-step; ``rig``: the
     core's counts; ``send_errors``: failed sends by message; ``wall_s`` and
     ``cpu_s``: the run's wall and CPU time, ``cpu_fraction`` their ratio
-    (None without wall time); ``realtime``: None in lockstep.
+    (None without wall time); ``realtime``: None in lockstep; ``profile``:
+    what the drives speak, ``"dadhil"`` (the DBC) or ``"odrive"`` (CAN Simple).
     """
 
     scenario: str
@@ -391,6 +501,7 @@ class EmulatorSummary:
     cpu_s: float
     cpu_fraction: float | None
     realtime: RealtimeReport | None = None
+    profile: str = "dadhil"
 
     @property
     def gap_crossings(self) -> int:
@@ -398,9 +509,13 @@ class EmulatorSummary:
         return sum(self.rig.gap_crossings_per_mesh)
 
     def to_dict(self) -> dict[str, Any]:
-        """The JSON object of ``--json``: the rig's keys at the top level, ``realtime`` if any."""
+        """The JSON object of ``--json``: the rig's keys at the top level, ``realtime`` if any.
+
+        ``profile`` is written only when it is not ``"dadhil"`` (see the module docstring).
+        """
         out: dict[str, Any] = {
             "scenario": self.scenario,
+            **({} if self.profile == "dadhil" else {"profile": self.profile}),
             "timing": self.timing,
             "seed": self.seed,
             "stop_reason": self.stop_reason,
@@ -434,14 +549,16 @@ class EmulatorSummary:
             cpu_s=f("cpu_s", _num),
             cpu_fraction=f("cpu_fraction", _opt_num),
             realtime=None if realtime is None else f("realtime", RealtimeReport.from_dict),
+            profile=f("profile", _str) if "profile" in f.d else "dadhil",
         )
 
 
 def format_summary(summary: EmulatorSummary) -> str:
     """The final summary as a few human lines."""
     rig = summary.rig
+    profile = "" if summary.profile == "dadhil" else f" ({summary.profile} drives)"
     lines = [
-        f"firmware_sim summary: {summary.timing} run of {summary.scenario}, "
+        f"firmware_sim summary: {summary.timing} run of {summary.scenario}{profile}, "
         f"plant time {rig.plant_time_s:.3f} s, wall {summary.wall_s:.3f} s, "
         f"stopped: {summary.stop_reason}"
     ]
@@ -455,7 +572,16 @@ def format_summary(summary: EmulatorSummary) -> str:
         f"{name} " + ", ".join(f"{k} {v}" for k, v in t.to_dict().items())
         for name, t in rig.watchdog_trips.items()
     )
-    lines.append(f"  watchdog trips: {trips}")
+    if rig.watchdog_trips:
+        lines.append(f"  watchdog trips: {trips}")
+    for name, axis in rig.axes.items():
+        rejected_axis = sum(axis.rejected.values())
+        lines.append(
+            f"  {name} (ODrive node {axis.node_id}): {axis.state.name}, "
+            f"error {axis.error_names}; accepted {axis.accepted}, rejected {rejected_axis}, "
+            f"ignored {axis.ignored}, unknown {axis.unknown}; "
+            f"watchdog trips {axis.watchdog_trips}"
+        )
     if any(rig.fault_trips.values()):
         faults = "; ".join(
             f"{name} " + ", ".join(f"{k} {v}" for k, v in t.items())

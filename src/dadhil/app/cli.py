@@ -263,6 +263,8 @@ def _print_loop_summary(title: str, summary: dict[str, Any]) -> None:
 def _run_scenario(args: argparse.Namespace) -> Scenario:
     """The scenario of ``run``/``hil`` with ``--rate`` and ``--timing`` applied, parsed once."""
     scenario = load_scenario(args.scenario).with_emulator(timing=args.timing)
+    if args.profile:
+        scenario = scenario.with_drive(profile=args.profile)
     try:
         return scenario.with_loop(rate_hz=args.rate)
     except ConfigError as exc:
@@ -509,6 +511,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
             type=number(0, 1e6, hi_open=True),
             help="unixcan: spin this long in recv before sleeping (default 100; about the "
             "period: a core busy, the lowest latency)",
+        )
+        p.add_argument(
+            "--profile",
+            choices=("dadhil", "odrive"),
+            help="the drives' protocol: dadhil (our DBC, E2E) or odrive (CAN Simple 0.6); "
+            "default: the scenario's [drive] profile",
         )
         p.add_argument("--json", metavar="OUT.json", help="write the summary")
         add_record_arguments(p)

@@ -341,9 +341,13 @@ def run_hil(opts: HilOptions) -> HilResult:
                         interface, channel, env, telemetry, opts.monitor_stderr, opts.bitrate
                     )
                 )
+            emulator_args = opts.emulator_args
+            if scenario.drive.profile == "odrive":
+                nodes = f"{scenario.drive.odrive_node1},{scenario.drive.odrive_node2}"
+                emulator_args += ("--profile", "odrive", "--odrive-nodes", nodes)
             child = stack.enter_context(
                 emulator_process(
-                    scenario_file, interface, channel, opts.bitrate, env, work, opts.emulator_args
+                    scenario_file, interface, channel, opts.bitrate, env, work, emulator_args
                 )
             )
             recorder = open_recorder(opts.record, scenario, channel)
