@@ -13,8 +13,9 @@ only, with a warning where not permitted). ``--fault KIND:key=value,...``
 takes the fields of a ``[[fault]]`` table and adds to the scenario's faults.
 ``--profile odrive`` makes the two drives ODrive axes speaking CAN Simple 0.6
 (nodes ``--odrive-nodes``, default 1,2; the encoder stays the DBC's ENC_POS),
-released when both axes are in closed loop (``--release`` defaults to
-``armed`` then; ``running`` is refused): see :mod:`firmware_sim.emulator`.
+released by default when both axes are in closed loop (``--release armed``;
+``running`` waits for the controller's CTRL_HEARTBEAT as with the native drives,
+what ``dadhil hil --profile odrive`` uses): see :mod:`firmware_sim.emulator`.
 The emulator runs until SIGINT or SIGTERM, or for ``--duration`` seconds of
 plant time; then it prints a summary on stdout (and writes it as JSON with
 ``--json PATH``: :meth:`~firmware_sim.summary.EmulatorSummary.to_dict`),

@@ -45,7 +45,8 @@ Start fixture (release)
       brake, then sends it), so scenario time 0 is its first running cycle;
     * ``release="armed"``: the first instant a drive is ARMED (``odrive``
       profile: the first instant *both* axes are in CLOSED_LOOP_CONTROL, see
-      below; its default, since CAN Simple has no controller heartbeat);
+      below; its default, since CAN Simple has no controller heartbeat:
+      ``running`` still works when the controller sends our CTRL_HEARTBEAT);
     * ``release="start"``: at t = 0; the plant runs through the boot, unpowered.
 
     The held state is the offline simulation's initial state: preloaded with
@@ -129,10 +130,13 @@ Drive profiles (``profile``)
     while an axis is not in closed loop (ignored and counted); the arming
     frames (Set_Controller_Mode TORQUE_CONTROL / PASSTHROUGH, Set_Axis_State
     CLOSED_LOOP_CONTROL) go before the torques of the same period. The
-    release: CAN Simple has no controller heartbeat, so ``"running"`` is
-    refused and ``"armed"`` (the profile's default) lets go the first
-    instant both axes are in CLOSED_LOOP_CONTROL: a controller arms both
-    (each starts at zero torque), then streams its torques. Fault injection
+    release: CAN Simple has no controller heartbeat, so ``"armed"`` (the
+    profile's default) lets go the first instant both axes are in
+    CLOSED_LOOP_CONTROL: a controller arms both (each starts at zero
+    torque), then streams its torques. The brake is the rig's fixture, not
+    the drives', so it still hears the DBC's CTRL_HEARTBEAT: ``"running"``
+    lets go at the RUNNING announcement of dadhil's controller, as with the
+    native drives (``dadhil hil --profile odrive``: the same transient). Fault injection
     is limited to what the profile has: frame faults on ENC_POS, bus
     silence, encoder and backlash faults (no ``drive_fault``, no faults on
     DBC drive messages). :func:`check_profile` says what is refused.
@@ -291,8 +295,7 @@ def check_profile(
 
     Raises:
         ConfigError: an unknown profile; with ``odrive``: not two distinct node
-            IDs 0..63, a node whose 32 IDs hold a message of ``codec``'s DBC,
-            the ``running`` release (no controller heartbeat in CAN Simple), a
+            IDs 0..63, a node whose 32 IDs hold a message of ``codec``'s DBC, a
             ``drive_fault`` or a frame fault on a message other than ENC_POS.
     """
     if profile not in PROFILES:
@@ -314,11 +317,6 @@ def check_profile(
                 f"--odrive-nodes: node {node} uses IDs 0x{lo:03X}..0x{hi:03X}, which hold "
                 f"{', '.join(clash)} of the DBC"
             )
-    if release == "running":
-        raise ConfigError(
-            "release 'running' waits for a CTRL_HEARTBEAT, which the odrive profile does not "
-            "have: use armed (both axes in closed loop) or start"
-        )
     for fault in faults:
         if fault.kind == "drive_fault":
             raise ConfigError(
@@ -438,7 +436,10 @@ class Rig:
         self.receiver = codec.receiver(
             messages=EMULATOR_RECEIVES, max_counter_jump=scenario.protocol.max_counter_jump
         )
-        self._rx_ids = {} if odrive else {codec.frame_id(n): n for n in EMULATOR_RECEIVES}
+        # With odrive the rig's brake fixture still hears the controller's heartbeat
+        # (release "running"); the drives' commands are the axes'.
+        rx_names = ("CTRL_HEARTBEAT",) if odrive else EMULATOR_RECEIVES
+        self._rx_ids = {codec.frame_id(n): n for n in rx_names}
         self._pair_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
         self._drive_of = dict(zip(("DRV1_CMD", "DRV2_CMD"), self.drives, strict=False))
         self._tx = {name: codec.encoder(name, saturate=True) for name in EMULATOR_SENDS}
@@ -539,6 +540,11 @@ class Rig:
         return is_pair
 
     def _receive_odrive(self, frame_id: int, data: bytes) -> bool:
+        if frame_id in self._rx_ids:  # CTRL_HEARTBEAT: for the brake (release "running")
+            self._deliver("CTRL_HEARTBEAT", frame_id, data)
+            if not self.lockstep:
+                self._check_release()
+            return False
         node, cmd = frame_id >> od.CMD_BITS, frame_id & 0x1F
         index = self._axis_index.get(node) if frame_id <= 0x7FF else None
         if index is None:

@@ -29,7 +29,5 @@ def test_hil_over_the_odrive_profile_tracks_like_the_native_one(tmp_path: Path) 
     assert summary["cause"] is None and summary["phase"] == "STOPPED"
     assert summary["cycles"] == 10_000  # paper: 10 s at 1 kHz
     assert summary["emulator"]["profile"] == "odrive"
-    # The brake lets go when both axes arm (CAN Simple has no controller heartbeat), 0.3 s
-    # before the reference starts: the transient is longer than the native run's (README).
-    assert summary["rmse_rad"] <= 0.02
+    assert summary["rmse_rad"] <= 0.008  # the native profile's targets on paper
     assert summary["rmse_steady_rad"] <= 0.0015

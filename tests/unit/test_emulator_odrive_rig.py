@@ -19,7 +19,7 @@ import pytest
 from dadhil.config import FaultConfig, Scenario, load_scenario
 from dadhil.errors import ConfigError
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import Codec
+from dadhil.protocol.codec import Codec, ControllerState
 from dadhil.protocol.encoder import TWO_PI
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode, OdriveCmd
 from firmware_sim.__main__ import build_parser, main
@@ -152,9 +152,19 @@ def test_release_in_realtime_is_the_sub_step_of_the_second_arming():
     assert rig.summary().released_at_s == pytest.approx(37 * rig.dt)
 
 
-def test_the_running_release_and_dadhil_faults_are_refused_with_the_odrive_profile():
-    with pytest.raises(ConfigError, match="CTRL_HEARTBEAT"):
-        Rig(scenario(), CODEC, lockstep=True, profile="odrive", release="running")
+def test_the_running_release_still_hears_the_controllers_heartbeat_with_the_odrive_profile():
+    """The brake is the rig's fixture, not the drives' protocol: dadhil's controller
+    announces RUNNING with its CTRL_HEARTBEAT on either profile, and the rig lets go."""
+    rig = Rig(scenario(), CODEC, lockstep=False, profile="odrive", release="running")
+    hb = CODEC.encoder("CTRL_HEARTBEAT")
+    assert rig.receives(hb.frame_id)
+    rig.receive(hb.frame_id, hb.pack(int(ControllerState.READY)))
+    assert not rig.released
+    rig.receive(hb.frame_id, hb.pack(int(ControllerState.RUNNING)))
+    assert rig.released
+
+
+def test_dadhil_faults_and_clashing_nodes_are_refused_with_the_odrive_profile():
     drive_fault = FaultConfig(kind="drive_fault", fault="OVERTEMP", start_s=1.0)
     with pytest.raises(ConfigError, match="drive_fault"):
         Rig(scenario((drive_fault,)), CODEC, lockstep=True, profile="odrive")
@@ -314,14 +324,15 @@ def test_other_ids_are_ignored_and_counted():
     rig.boundary()
     dbc = CODEC.encoder("DRV1_CMD")
     assert not rig.receive(dbc.frame_id, dbc.pack(0.1, 1))  # dadhil's command: not ours
+    # The controller's heartbeat is the brake's (release "running"): handled, not a pair.
     assert not rig.receive(CODEC.frame_id("CTRL_HEARTBEAT"), bytes(8))
     assert not client.send(3, OdriveCmd.SET_INPUT_TORQUE, od.set_input_torque(0.1))  # node 3
-    assert rig.ignored == 3 and not any(rig.pair)
+    assert rig.ignored == 2 and not any(rig.pair)
     client.send(1, OdriveCmd(0x001), bytes(8))  # a heartbeat with our node ID: not a command
     assert rig.axes[0].stats.unknown == 1
     assert rig.receives(od.frame_id(1, OdriveCmd.SET_AXIS_STATE))
     assert not rig.receives(od.frame_id(1, OdriveCmd.HEARTBEAT))
-    assert not rig.receives(CODEC.frame_id("CTRL_HEARTBEAT"))
+    assert rig.receives(CODEC.frame_id("CTRL_HEARTBEAT"))
     assert client.send(2, OdriveCmd.SET_INPUT_TORQUE, od.set_input_torque(0.0))
     assert rig.pair == [False, True]
 
@@ -365,7 +376,6 @@ def exit_status(argv: list[str]) -> int:
 @pytest.mark.parametrize(
     ("extra", "needle"),
     [
-        (["--release", "running"], "CTRL_HEARTBEAT"),
         (["--odrive-nodes", "1"], "two node IDs"),
         (["--odrive-nodes", "1,12"], "ENC_POS"),
         (["--fault", "drive_fault:fault=OVERTEMP"], "drive_fault"),

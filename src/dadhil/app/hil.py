@@ -344,7 +344,10 @@ def run_hil(opts: HilOptions) -> HilResult:
             emulator_args = opts.emulator_args
             if scenario.drive.profile == "odrive":
                 nodes = f"{scenario.drive.odrive_node1},{scenario.drive.odrive_node2}"
+                # The rig's brake waits for the controller's RUNNING heartbeat (our fixture,
+                # not the drives' protocol), as in a native run.
                 emulator_args += ("--profile", "odrive", "--odrive-nodes", nodes)
+                emulator_args += ("--release", "running")
             child = stack.enter_context(
                 emulator_process(
                     scenario_file, interface, channel, opts.bitrate, env, work, emulator_args
