@@ -143,7 +143,7 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
         choices=RELEASE_MODES,
         help="when the rig's brake lets the pendulum go: on the controller's RUNNING "
         "heartbeat (default), when a drive is first armed (--profile odrive: when both "
-        "axes are in CLOSED_LOOP_CONTROL; its default, running is refused), or at start",
+        "axes are in CLOSED_LOOP_CONTROL; its default there), or at start",
     )
     run.add_argument(
         "--preload",
