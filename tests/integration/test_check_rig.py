@@ -42,6 +42,23 @@ def _emulator(base: str, channel: str, *extra: str) -> subprocess.Popen[str]:
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < deadline, "emulator did not come up"
         time.sleep(0.05)
+    # Up is not sending yet: a fresh checkout compiles the plant first (seconds). Wait for
+    # the encoder's frames and both drives' status before a check listens.
+    import can
+
+    from dadhil.protocol.codec import Codec
+
+    codec = Codec.load()
+    want = {codec.frame_id(n) for n in ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS")}
+    heard: set[int] = set()
+    with can.Bus(interface="unixcan", channel=channel, base_dir=base) as bus:
+        deadline = time.monotonic() + 60
+        while heard != want:
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, f"the emulator is silent (heard {heard})"
+            msg = bus.recv(0.2)
+            if msg is not None and msg.arbitration_id in want:
+                heard.add(msg.arbitration_id)
     time.sleep(0.5)  # past the drives' boot
     return proc
 

@@ -630,9 +630,13 @@ def test_realtime_arming_and_watchdog_window(bus_dir):
     # The exact 50 ms window is checked in lockstep above; in real time this shared VM
     # can stall a process for milliseconds (README), so a window missed because of a
     # stall is tried again, up to three times.
-    tries = []
+    tries: list[object] = []
     for attempt in range(3):
-        seen, trip, lag_max_us = _watchdog_window_once(bus_dir, f"rtw{attempt}")
+        try:
+            seen, trip, lag_max_us = _watchdog_window_once(bus_dir, f"rtw{attempt}")
+        except AssertionError as exc:  # a stall before the drive was seen ARMED: again
+            tries.append(f"attempt {attempt}: {str(exc).splitlines()[0]}")
+            continue
         tries.append((seen, trip, lag_max_us))
         # Status frames come every 10 ms: the first one showing the trip is at most
         # one status period (plus scheduling slack) after it.
