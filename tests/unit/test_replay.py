@@ -368,8 +368,12 @@ def test_a_stop_ends_the_loop_between_two_frames_and_the_report_tells() -> None:
 def test_a_stop_while_waiting_for_a_far_frame_ends_at_once() -> None:
     frames = [frame(T0_NS, 0x300), frame(T0_NS + 3600 * 10**9, 0x301)]  # an hour later
     stop = threading.Event()
-    threading.Timer(0.1, stop.set).start()
-    report = replay(StubBus(), build_schedule(frames), stop=stop)
+
+    def stop_soon_after_the_first(bus: StubBus) -> None:  # not before it: a slow host
+        if not bus.sent:
+            threading.Timer(0.1, stop.set).start()
+
+    report = replay(StubBus(stop_soon_after_the_first), build_schedule(frames), stop=stop)
     assert report.frames_sent == 1 and report.duration_s < 5
 
 
