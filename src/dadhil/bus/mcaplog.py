@@ -687,6 +687,13 @@ class _Bus:
         self.decoded: dict[str, _Decoded] = {}
 
 
+def _frame_cdr_format(n: int) -> str:
+    """``struct`` format of a ``can_msgs/msg/Frame`` CDR payload whose frame_id has ``n`` bytes
+    with its NUL: encapsulation, stamp, frame_id, then the body 4-aligned (CDR strings
+    count their NUL; the body starts after the string length at offset 8)."""
+    return f"4siII{n}s{-n % 4}xI???B8s"
+
+
 def frame_record_packer(cid: int, frame_id: bytes) -> Callable[..., bytes]:
     """``pack(ns, sec, nsec, msg)``: the whole ``Message`` record of a classic frame.
 
@@ -695,9 +702,8 @@ def frame_record_packer(cid: int, frame_id: bytes) -> Callable[..., bytes]:
     ``sec``/``nsec``, ``frame_id``) in one ``struct`` call: what
     :meth:`McapWriter.on_message_received` appends with :meth:`McapFile.append`.
     """
-    n = len(frame_id) + 1  # CDR strings count their NUL
-    pad = -n % 4  # the CDR body starts 4-aligned after the string length at offset 8
-    s = struct.Struct(f"<BQHIQQ4siII{n}s{pad}xI???B8s")
+    n = len(frame_id) + 1
+    s = struct.Struct(f"<BQHIQQ{_frame_cdr_format(n)}")
     length = s.size - 9
     pack = s.pack
 
@@ -1360,7 +1366,7 @@ def frame_cdr_packer(channel: object, tx: bool) -> Callable[[int, can.Message], 
     """
     frame_id = _frame_id(channel, tx)
     n = len(frame_id) + 1
-    s = struct.Struct(f"<4siII{n}s{-n % 4}xI???B8s")
+    s = struct.Struct("<" + _frame_cdr_format(n))
     pack = s.pack
 
     def pack_cdr(ns: int, msg: can.Message) -> bytes:
