@@ -176,10 +176,16 @@ def test_controller_killed_drives_disarm_by_watchdog(bus_env, tmp_path):
     codec = Codec.load()
     listener = can.Bus(interface="unixcan", channel="k2", base_dir=str(base))
     emu = _start_emulator(env, "k2")
-    # Tolerant of host stalls: this test is about the drives' watchdog, not the encoder's.
-    ctrl = _start_controller(env, "k2", tmp_path / "run.json", "--encoder-timeout-ms", "50")
+    # Tolerant of host stalls (this VM stalls up to ~80 ms at times): this test is about
+    # the drives' watchdog, not the encoder's, so a stall while arming must not end it SAFE.
+    ctrl = _start_controller(env, "k2", tmp_path / "run.json", "--encoder-timeout-ms", "500")
     try:
-        _wait_running(listener, codec)
+        try:
+            _wait_running(listener, codec)
+        except AssertionError as e:
+            ctrl.kill()
+            _, err = ctrl.communicate(timeout=10)
+            raise AssertionError(f"{e}; controller said: {err.strip()[-600:]}") from None
         ctrl.kill()
         killed = time.monotonic()
         ctrl.wait()
