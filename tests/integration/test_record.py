@@ -103,6 +103,33 @@ def test_rerun_of_the_recording_gives_the_recorded_torques(
     assert report["rerun_phase"] == "STOPPED"
 
 
+def test_rerun_of_an_odrive_recording_gives_the_recorded_torques(tmp_path: Path) -> None:
+    """The ODrive profile's commands are Set_Input_Torque frames: the re-run decodes
+    them by the recorded scenario's profile, and matches them exactly."""
+    mcap, summary = tmp_path / "odrive.mcap", tmp_path / "odrive.json"
+    res = dadhil(
+        "hil", "--quiet", "--timing", "lockstep", "--duration", "1", "--profile", "odrive",
+        "--record", str(mcap), "--json", str(summary),
+    )  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    out = tmp_path / "rerun.json"
+    res = dadhil("rerun", str(mcap), "--json", str(out), "--quiet")
+    assert res.returncode == 0, res.stderr
+    report = json.loads(out.read_text())
+    assert report["cycles_compared"] == json.loads(summary.read_text())["cycles"] == 1000
+    assert report["max_torque_diff"] == 0.0
+    assert report["mode_mismatches"] == 0 and report["cycles_unmatched"] == 0
+    # A changed law on the same readings differs: the comparison can fail.
+    changed = tmp_path / "pid.toml"
+    changed.write_text(
+        'base = "paper"\nname = "paper-pid"\n\n[controller]\nlaw = "pid"\n\n'
+        '[drive]\nprofile = "odrive"\n'
+    )
+    res = dadhil("rerun", str(mcap), "--scenario", str(changed), "--json", str(out), "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(out.read_text())["max_torque_diff"] > 1e-3
+
+
 def test_rerun_with_a_changed_controller_differs(
     recorded: tuple[Path, dict], tmp_path: Path
 ) -> None:

@@ -9,7 +9,8 @@ What it is for
     :class:`~dadhil.node.supervisor.Supervisor` (the pure core: no bus, no
     clock) is fed the received frames with their timestamps as its time, and
     each RUNNING cycle's commands are compared with the commands recorded after
-    the same frame: decoded torques through the DBC, cycle by cycle. For the
+    the same frame: decoded torques through the drive profile's codec (our DBC, or
+    ODrive CAN Simple's Set_Input_Torque), cycle by cycle. For the
     same scenario and version, ``max_torque_diff`` is 0 exactly; ``--scenario``
     re-runs a changed design on the same readings.
 
@@ -28,6 +29,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -40,7 +42,8 @@ from dadhil.config import Scenario, load_scenario
 from dadhil.errors import DadhilError
 from dadhil.node.recorder import SUPERVISOR_METADATA
 from dadhil.node.supervisor import Phase, Supervisor, SupervisorOptions
-from dadhil.protocol.codec import Codec
+from dadhil.protocol import odrive
+from dadhil.protocol.codec import Codec, DriveMode
 
 SCENARIO_ATTACHMENT = "scenario.toml"
 
@@ -119,6 +122,28 @@ class RerunReport:
         return asdict(self)
 
 
+def _command_decoder(codec: Codec, scenario: Scenario) -> Callable[[int, bytes], tuple[float, int]]:
+    """(torque N m, drive mode) of a command frame, in the scenario's drive profile.
+
+    The ODrive's Set_Input_Torque has no mode: its axis state is the mode, so a
+    command is counted as TORQUE (the profile sends it only to armed axes).
+    """
+    if scenario.drive.profile == "odrive":
+
+        def odrive_command(_frame_id: int, data: bytes) -> tuple[float, int]:
+            return odrive.parse_set_input_torque(data), int(DriveMode.TORQUE)
+
+        return odrive_command
+    decoder = codec.receiver(messages=["DRV1_CMD", "DRV2_CMD"])
+
+    def native_command(frame_id: int, data: bytes) -> tuple[float, int]:
+        decoder.reset()  # each frame on its own: the counters are the bus's business
+        _, (tau, mode) = decoder.unpack(frame_id, data)
+        return float(tau), int(mode)
+
+    return native_command
+
+
 def rerun(path: str | os.PathLike[str], scenario: Scenario | None = None) -> RerunReport:
     """Feed the recorded received frames to a fresh supervisor and compare the commands."""
     name = os.fspath(path)
@@ -128,7 +153,7 @@ def rerun(path: str | os.PathLike[str], scenario: Scenario | None = None) -> Rer
         scenario = recorded_scenario(run, name)
     codec = Codec.load()
     sup = Supervisor(scenario, options, codec=codec)
-    decoder = codec.receiver(messages=["DRV1_CMD", "DRV2_CMD"])
+    decode = _command_decoder(codec, scenario)
     cmd_ids = set(sup.cmd_ids)
     started = False
     pending: tuple[int, list[tuple[float, int]]] | None = None  # the cycle's k, its commands
@@ -147,26 +172,21 @@ def rerun(path: str | os.PathLike[str], scenario: Scenario | None = None) -> Rer
             out = sup.on_frame(t, msg.arbitration_id, msg.data, t)
             fed += 1
             if out.cycle is not None and out.commands is not None and sup.phase is not Phase.SAFE:
-                values = []
-                for frame in out.commands:
-                    decoder.reset()
-                    _, (tau, mode) = decoder.unpack(frame.frame_id, frame.data)
-                    values.append((float(tau), int(mode)))
+                values = [decode(frame.frame_id, frame.data) for frame in out.commands]
                 pending = (out.cycle.k, values)
         elif msg.arbitration_id in cmd_ids and pending is not None:
-            decoder.reset()
             try:
-                _, (tau, mode) = decoder.unpack(msg.arbitration_id, bytes(msg.data))
+                tau, mode = decode(msg.arbitration_id, bytes(msg.data))
             except DadhilError:
                 continue
             k, values = pending
             index = 0 if msg.arbitration_id == sup.cmd_ids[0] else 1
             want_tau, want_mode = values[index]
-            diff = abs(float(tau) - want_tau)
+            diff = abs(tau - want_tau)
             if diff > worst:
                 worst, worst_k = diff, k
             sq += diff * diff
-            if int(mode) != want_mode:
+            if mode != want_mode:
                 mismatched_modes += 1
             if index == 1:
                 compared += 1
