@@ -252,18 +252,28 @@ def test_controller_over_slcan_against_the_emulator_end_to_end(bus_env, tmp_path
     assert summary["phase"] == "STOPPED"
 
 
-def test_dadhil_hil_with_the_controller_behind_an_emulated_slcan_adapter(tmp_path: Path) -> None:
+@pytest.mark.parametrize("profile", ["dadhil", "odrive"])
+def test_dadhil_hil_with_the_controller_behind_an_emulated_slcan_adapter(
+    tmp_path: Path, profile: str
+) -> None:
     """``dadhil hil --adapter slcan``: the controller on python-can's stock slcan
-    interface, through the adapter's pseudo-terminal, the emulator on unixcan."""
+    interface, through the adapter's pseudo-terminal, the emulator on unixcan; with
+    our drives and with ODrive CAN Simple axes."""
     out = tmp_path / "hil.json"
     res = subprocess.run(
         [sys.executable, "-m", "dadhil", "hil", "--adapter", "slcan", "--timing", "lockstep",
-         "--duration", "1", "--quiet", "--json", str(out)],
+         "--profile", profile, "--duration", "1", "--quiet", "--json", str(out)],
         capture_output=True, text=True, timeout=180, check=False,
     )  # fmt: skip
     assert res.returncode == 0, res.stderr
     summary = json.loads(out.read_text())
     assert summary["cause"] is None and summary["phase"] == "STOPPED"
     assert summary["cycles"] == 1000
-    assert summary["emulator"]["received"]["DRV1_CMD"] >= 1000  # every command came through
+    emulator = summary["emulator"]
+    if profile == "odrive":  # every Set_Input_Torque came through, none refused
+        for axis in emulator["axes"].values():
+            assert axis["accepted"] >= 1000 and not axis["rejected"], axis
+            assert not any(axis["trips"].values()), axis
+    else:
+        assert emulator["received"]["DRV1_CMD"] >= 1000  # every command came through
     assert sum(summary["rejected"].values()) == 0
