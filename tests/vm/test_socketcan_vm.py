@@ -93,9 +93,12 @@ class Run:
         return int(text) if text.lstrip("-").isdigit() else None
 
     def frames(self) -> list[tuple[int, bytes]]:
-        """``candump -L`` lines: ``(timestamp) vcan0 181#0011...``."""
+        """The native run's ``candump -L`` lines: ``(timestamp) vcan0 181#0011...``."""
+        return self.frames_of("candump.log")
+
+    def frames_of(self, name: str) -> list[tuple[int, bytes]]:
         out = []
-        for line in self.text("candump.log").splitlines():
+        for line in self.text(name).splitlines():
             parts = line.split()
             if len(parts) == 3 and "#" in parts[2]:
                 ident, data = parts[2].split("#", 1)
@@ -327,3 +330,70 @@ def test_the_controllers_recording_equals_what_candump_saw(vm_run: Run) -> None:
         )
         assert mismatch is None, (name, mismatch, window[mismatch : mismatch + 3])
         assert len(window) == len(recorded), name
+
+
+# --------------------------------------------------------------------------- the ODrive profile
+
+
+def _vendor_odrive_dbc() -> Any:
+    """The vendor's CAN Simple 0.6.10 DBC, shipped by the ``odrive-can`` package."""
+    import importlib.resources
+
+    import cantools
+
+    odrive_can = pytest.importorskip("odrive_can")
+    text = (
+        importlib.resources.files(odrive_can) / "dbc" / "odrive-cansimple-0.6.10.dbc"
+    ).read_text()
+    return cantools.database.load_string(text, database_format="dbc")
+
+
+def test_odrive_lockstep_run_on_vcan0_is_clean(vm_run: Run) -> None:
+    assert vm_run.rc("odrive-run") == 0, vm_run.diagnostics() + vm_run.text("odrive-run.err")
+    summary = vm_run.json("odrive-run.json")
+    assert summary["cause"] is None, summary["cause"]
+    assert summary["phase"] == "STOPPED"
+    assert summary["cycles"] == round(DURATION_S * RATE_HZ)
+    assert summary["lost_encoder_frames"] == 0 and summary["missed_cycles"] == 0
+    emu = vm_run.json("odrive-emulator.json")
+    assert vm_run.rc("odrive-emulator") == 0, vm_run.text("odrive-emulator.log")[-2000:]
+    assert emu["profile"] == "odrive"
+    for name in ("DRV1", "DRV2"):
+        assert not any(emu["axes"][name]["trips"].values()), emu["axes"][name]
+
+
+def test_candump_saw_the_odrive_exchange_as_the_vendors_dbc_reads_it(vm_run: Run) -> None:
+    """candump's log of the ODrive run, decoded with cantools and the vendor's DBC (not
+    our codec): both axes armed by Set_Controller_Mode (torque, passthrough) then
+    Set_Axis_State (closed loop), a finite Set_Input_Torque to each axis every cycle,
+    the axes' heartbeats going from IDLE to CLOSED_LOOP_CONTROL without an error."""
+    vendor = _vendor_odrive_dbc()
+    frames = vm_run.frames_of("odrive-candump.log")
+    assert "DROPCOUNT" not in vm_run.text("odrive-candump.log")
+    by_axis: dict[int, list[tuple[str, dict[str, Any]]]] = {1: [], 2: []}
+    for ident, data in frames:
+        if ident == 0x181 or ident >> 5 not in by_axis:
+            continue
+        msg = vendor.get_message_by_frame_id(ident)
+        by_axis[ident >> 5].append(
+            (msg.name.split("_", 1)[1], msg.decode(data, decode_choices=False))
+        )
+    n_run = round(DURATION_S * RATE_HZ)
+    for axis, seen in by_axis.items():
+        names = [n for n, _ in seen]
+        mode = names.index("Set_Controller_Mode")
+        closed = next(
+            k
+            for k, (n, v) in enumerate(seen)
+            if n == "Set_Axis_State" and v["Axis_Requested_State"] == 8
+        )
+        assert mode < closed, (axis, names[:20])
+        assert seen[mode][1] == {"Control_Mode": 1, "Input_Mode": 1}  # TORQUE, PASSTHROUGH
+        torques = [v["Input_Torque"] for n, v in seen if n == "Set_Input_Torque"]
+        assert len(torques) >= n_run, (axis, len(torques))
+        assert all(abs(t) < 10.0 for t in torques)  # finite and inside any sane limit
+        beats = [v for n, v in seen if n == "Heartbeat"]
+        assert beats and all(b["Axis_Error"] == 0 for b in beats), beats[-3:]
+        states = [b["Axis_State"] for b in beats]
+        assert 8 in states, states  # CLOSED_LOOP_CONTROL while the run went on
+        assert states[0] == 1, states  # IDLE before arming

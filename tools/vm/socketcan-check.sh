@@ -11,6 +11,9 @@
 #   rcvlist.txt        the kernel's CAN filter lists (/proc/net/can/rcvlist_fil, _sff)
 #                      taken during the controller's run, after the release
 #   cangen.err         cangen's messages (the flood; cangen.pid its process)
+#   odrive-*           then the same lockstep pair with --profile odrive (ODrive CAN
+#                      Simple axes): odrive-candump.log, odrive-emulator.log/.json,
+#                      odrive-run.json/.err
 #   times              elapsed guest seconds of each step; rc.* exit codes
 # Foreign traffic during the lockstep run: from the moment the controller's kernel
 # filters are set until its run is over, cangen floods FLOOD_ID (not in the DBC;
@@ -92,6 +95,39 @@ fi
 kill -TERM $EMU 2>/dev/null
 wait $EMU
 echo $? > "$OUT/rc.emulator"
+sleep 0.2
+kill -INT $CANDUMP 2>/dev/null
+wait $CANDUMP
+stamp native_done
+
+# The ODrive profile on the same vcan0: the emulator plays two CAN Simple axes (nodes 1
+# and 2) and the load encoder, the controller arms them the ODrive way; lockstep again.
+# Its own candump log, so the native run's checks see the native run alone.
+candump -L -d -r 8388608 vcan0 > "$OUT/odrive-candump.log" 2> "$OUT/odrive-candump.err" &
+CANDUMP=$!
+sleep 0.2
+"$PY" -m firmware_sim -i socketcan -c vcan0 --scenario paper --timing lockstep \
+    --profile odrive --odrive-nodes 1,2 --release running \
+    --json "$OUT/odrive-emulator.json" > "$OUT/odrive-emulator.log" 2>&1 &
+EMU=$!
+i=0
+until grep -q "lockstep run" "$OUT/odrive-emulator.log" 2>/dev/null; do
+    i=$((i + 1))
+    if [ $i -gt 1200 ] || ! kill -0 $EMU 2>/dev/null; then
+        echo "emulator not ready" >> "$OUT/odrive-emulator.log"
+        break
+    fi
+    sleep 0.1
+done
+stamp odrive_emulator_ready
+"$PY" -m dadhil run -i socketcan -c vcan0 --scenario paper --timing lockstep \
+    --profile odrive --duration "$DURATION" --quiet --json "$OUT/odrive-run.json" \
+    > "$OUT/odrive-run.out" 2> "$OUT/odrive-run.err"
+echo $? > "$OUT/rc.odrive-run"
+stamp odrive_run_done
+kill -TERM $EMU 2>/dev/null
+wait $EMU
+echo $? > "$OUT/rc.odrive-emulator"
 sleep 0.2
 kill -INT $CANDUMP 2>/dev/null
 wait $CANDUMP

@@ -127,6 +127,25 @@ def bus_kwargs(items: Sequence[str]) -> dict[str, Any]:
     return kwargs
 
 
+def apply_rig_bus(args: argparse.Namespace, rig: Any) -> None:
+    """Fill ``-i``, ``-c``, ``-b`` and ``--bus-kwargs`` left out on the command line from a
+    rig file's ``[bus]`` (``rig``: its interface, channel, bitrate and kwargs; empty and
+    0 are "not given").
+
+    The command line wins: another ``-i`` ignores the file's bus altogether (a rig
+    file run on a virtual bus), the same ``-i`` takes what else it leaves out, and
+    its ``--bus-kwargs`` come after the file's.
+    """
+    if not rig.interface or args.interface not in (None, rig.interface):
+        return
+    args.interface = rig.interface
+    if args.channel is None and rig.channel:
+        args.channel = rig.channel
+    if args.bitrate is None and rig.bitrate:
+        args.bitrate = rig.bitrate
+    args.bus_kwargs = [*rig.kwargs, *args.bus_kwargs]
+
+
 def open_bus(
     interface: str | None, channel: str | None, bitrate: int | None = None, **kwargs: Any
 ) -> can.BusABC:
