@@ -75,7 +75,6 @@ from dadhil.app.report import (
 )
 from dadhil.bus.busload import bus_load, frame_bits
 from dadhil.bus.mcaplog import McapReader, open_log, scan
-from dadhil.bus.shell import EXIT_USAGE, OneLineParser
 from dadhil.bus.timing import percentile
 from dadhil.config import Scenario, load_scenario
 from dadhil.control.design import rigid_model
@@ -680,19 +679,10 @@ def add_report_command(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dadhil.app.logreport``: the ``report`` sub-command on its own."""
-    parser = OneLineParser(prog="dadhil report", description=_DESCRIPTION)
-    _add_arguments(parser)
-    args = parser.parse_args(argv)
-    try:
-        return int(cmd_report(args))
-    except DadhilError as exc:
-        print(f"dadhil: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except OSError as exc:
-        where = f" {exc.filename}" if exc.filename else ""
-        print(f"dadhil: error:{where} {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_USAGE
+    """``python -m dadhil.app.logreport ...``: ``dadhil report ...``, as the CLI runs it."""
+    from dadhil.app.cli import main as cli_main
+
+    return cli_main(["report", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -73,11 +73,10 @@ from __future__ import annotations
 import argparse
 import array
 import gc
-import logging
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -88,8 +87,6 @@ import numpy as np
 from dadhil.bus.mcaplog import McapLogError, McapReader, open_log, scan
 from dadhil.bus.shell import (
     EXIT_OK,
-    EXIT_USAGE,
-    OneLineParser,
     add_bus_arguments,
     bus_kwargs,
     install_stop_handlers,
@@ -624,28 +621,10 @@ def add_replay_command(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dadhil.app.replay FILE ...``: ``dadhil replay`` before the CLI has it.
+    """``python -m dadhil.app.replay ...``: ``dadhil replay ...`` (the CLI's errors, exit codes)."""
+    from dadhil.app.cli import main as cli_main
 
-    Errors as ``dadhil``'s own: one line ``dadhil: error: ...``, exit status 2.
-    """
-    parser = OneLineParser(prog="dadhil")
-    add_replay_command(parser.add_subparsers(dest="command", parser_class=OneLineParser))
-    args = parser.parse_args(["replay", *(sys.argv[1:] if argv is None else argv)])
-    logging.basicConfig(
-        level=logging.ERROR if args.quiet else logging.WARNING,
-        stream=sys.stderr,
-        format="dadhil: %(message)s",
-    )
-    func: Callable[[argparse.Namespace], int] = args.func
-    try:
-        return func(args)
-    except DadhilError as exc:
-        print(f"dadhil: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except OSError as exc:
-        where = f" {exc.filename}" if exc.filename else ""
-        print(f"dadhil: error:{where} {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return cli_main(["replay", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":
