@@ -122,7 +122,17 @@ Drive profiles (``profile``)
     a native drive's. Each axis sends its Heartbeat (100 ms) and
     Get_Encoder_Estimates (10 ms: its rotor's angle in turns and speed in
     turns/s, ``N * theta_i / 2 pi`` in the motor's own sense, so mirrored for
-    motor 2) on its own grid from t = 0; its watchdog (the scenario's
+    motor 2) on its own grid from t = 0. The position is that of a motor
+    encoder with the scenario's ``encoder.counts_per_rev`` per motor turn
+    (2^14: the ODrive S1 / Pro on-board encoder), the middle of its count, zero
+    where the load is at zero with the rotor centred in its gap; the speed is
+    the rotor's, unquantized. With a motor-side angle source
+    (``drive.angle_source`` ``motor`` or ``motor1``, docs/design.md §4.8) the
+    controller's cycle runs on these estimates: both axes then send them with
+    every ENC_POS instead (the loop rate; a rig sets
+    ``axis.config.can.encoder_msg_rate_ms`` to the period), after it and
+    drive 2's first, so drive 1's, which starts the cycle, finds the same
+    sample of drive 2 and of the load encoder. Its watchdog (the scenario's
     ``emulator.command_watchdog_s``, 50 ms) runs in plant time. In lockstep
     a *pair* is one Set_Input_Torque frame for each node, valid or not (a
     NaN torque ticks the clock but never feeds the watchdog), so a client
@@ -422,8 +432,13 @@ class Rig:
         self._actuators: tuple[DriveFirmware | OdriveAxis, DriveFirmware | OdriveAxis]
         self.drives: tuple[DriveFirmware, ...] = ()
         self.axes: tuple[OdriveAxis, ...] = ()
+        # A motor-side angle source: the axes' estimates go with every encoder sample.
+        self._estimates_with_encoder = odrive and drive.angle_source != "load"
         if odrive:
-            axis_timing = OdriveTiming(watchdog_timeout_s=em.command_watchdog_s)
+            axis_timing = OdriveTiming(
+                watchdog_timeout_s=em.command_watchdog_s,
+                encoder_rate_s=0.0 if self._estimates_with_encoder else OdriveTiming.encoder_rate_s,
+            )
             axis1, axis2 = (OdriveAxis(node, axis_timing) for node in odrive_nodes)
             self.axes = self._actuators = (axis1, axis2)
         else:
@@ -791,12 +806,15 @@ class Rig:
         The plant's motor states are load side with the load's sign: the rotor turns
         ``N`` times as far, and motor 2 is mounted mirrored. A miswired drive sees its
         rotor in its own (wrong) sense, as its status does with the dadhil profile.
+        The angle is a motor encoder's with ``encoder.counts_per_rev`` per turn: the
+        middle of its count (the speed is not quantized).
         """
         x = self.x
         sign = self.polarity[index] * (1.0 if index == 0 else -1.0) * self.gear / TWO_PI
-        if index == 0:
-            return sign * float(x[S.THETA_M1]), sign * float(x[S.OMEGA_M1])
-        return sign * float(x[S.THETA_M2]), sign * float(x[S.OMEGA_M2])
+        theta, omega = (S.THETA_M1, S.OMEGA_M1) if index == 0 else (S.THETA_M2, S.OMEGA_M2)
+        turns = sign * float(x[theta])
+        cpr = self.cpr
+        return (math.floor(turns * cpr) + 0.5) / cpr, sign * float(x[omega])
 
     def _sample(self, s: float) -> list[Outgoing]:
         out: list[Outgoing] = []
@@ -817,6 +835,13 @@ class Rig:
         frame = self._transmit("ENC_POS", s, counts, velocity, int(status))
         if frame is not None:
             out.append(frame)
+        if self._estimates_with_encoder:  # drive 2's first: drive 1's starts the cycle
+            for index in (1, 0):
+                est = self.axes[index].estimates(*self._motor_turns(index))
+                name = self._axis_names[index][int(OdriveCmd.GET_ENCODER_ESTIMATES)]
+                frame = self._emit(name, est.data)
+                if frame is not None:
+                    out.append(frame)
         if self.drives and self.j >= self._next_status_j:
             while self._next_status_j <= self.j:
                 self._next_status_j += self.status_every

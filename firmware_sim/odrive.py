@@ -42,7 +42,9 @@ Behaviour (a torque-mode subset of the firmware, simplified where noted)
     * Cyclic frames: Heartbeat every ``heartbeat_rate_s`` and
       Get_Encoder_Estimates every ``encoder_rate_s``, the first at t = 0, on a
       fixed grid (a late call sends one frame, not a burst, and keeps the grid).
-      A rate of 0 disables the message, as ``*_msg_rate_ms = 0`` does.
+      A rate of 0 disables the message, as ``*_msg_rate_ms = 0`` does;
+      :meth:`OdriveAxis.estimates` builds the estimates off the grid (the rig
+      then samples them with its load encoder, at the loop rate).
     * Garbage (a wrong length, NaN torque, a value outside its table) is
       counted in :attr:`OdriveAxis.stats` by reason and changes nothing, and
       does not feed the watchdog. Commands this model does not know are counted
@@ -241,6 +243,16 @@ class OdriveAxis:
             # Keep the grid: skip the slots missed by a late call, send once.
             self._slot[cmd] = math.floor((t + TIME_TOLERANCE_S) / self._rate[cmd]) + 1
         return out
+
+    def estimates(self, pos_turns: float, vel_turns_s: float) -> Frame:
+        """Get_Encoder_Estimates now, off the cyclic grid (``encoder_rate_s = 0`` then).
+
+        For a rig that samples the motor encoders with its load encoder, every
+        period: a controller whose angle source is the motors (the firmware's
+        ``encoder_msg_rate_ms`` set to the loop period).
+        """
+        fid = od.frame_id(self.node_id, OdriveCmd.GET_ENCODER_ESTIMATES)
+        return Frame(fid, od.encoder_estimates(pos_turns, vel_turns_s))
 
     # ------------------------------------------------------------ inputs
 

@@ -31,6 +31,9 @@ from dadhil.files import read_text
 
 INF = math.inf
 
+ANGLE_SOURCES = ("load", "motor", "motor1")
+"""``[drive] angle_source``: the load encoder, the mean of both motors, motor 1 alone."""
+
 
 def _rng(lo: float = -INF, hi: float = INF, *, lo_open: bool = False, hi_open: bool = False):
     """Field metadata: the allowed closed (or open) interval of a number."""
@@ -89,6 +92,14 @@ class DriveConfig:
     (ODrive CAN Simple 0.6, ``dbc/odrive-cansimple.dbc``, drive 1 and drive 2 at
     the node IDs ``odrive_node1`` / ``odrive_node2``); the load encoder is our
     ENC_POS node with either.
+
+    ``angle_source``: where the controller's measured load angle comes from
+    (docs/design.md §4.8). ``load``: the load encoder (ENC_POS), with either
+    profile. With ``odrive`` only, the axes' Get_Encoder_Estimates (motor side,
+    divided by ``plant.gear_ratio``, drive 2 mirrored): ``motor``, the mean of
+    both rotors (the preload holds them on opposite flanks, so the mean cancels
+    the half gap; dual drive only), or ``motor1``, drive 1's rotor alone (off by
+    the half gap). Either needs the estimates at the loop rate.
     """
 
     current_lag_s: float = _num(5e-4, 0.0, 0.1)
@@ -97,6 +108,24 @@ class DriveConfig:
     profile: str = field(default="dadhil", metadata=_choices("dadhil", "odrive"))
     odrive_node1: int = field(default=1, metadata=_rng(0, 63))
     odrive_node2: int = field(default=2, metadata=_rng(0, 63))
+    angle_source: str = field(default="load", metadata=_choices(*ANGLE_SOURCES))
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """The rig's CAN bus as python-can opens it: a rig file's defaults of ``-i``, ``-c``,
+    ``-b`` and ``--bus-kwargs`` (given on the command line, those win).
+
+    Empty strings and ``bitrate = 0`` mean "not given" (then python-can's own
+    configuration, ``~/.canrc`` or ``CAN_INTERFACE``, decides). ``kwargs`` are
+    ``KEY=VALUE`` strings as ``--bus-kwargs`` takes them, e.g.
+    ``["sleep_after_open=0.1", "tty_baudrate=115200"]`` for an slcan adapter.
+    """
+
+    interface: str = ""
+    channel: str = ""
+    bitrate: int = field(default=0, metadata=_rng(0, 100_000_000))
+    kwargs: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -319,6 +348,7 @@ class Scenario:
     protocol: ProtocolConfig = ProtocolConfig()
     limits: LimitsConfig = LimitsConfig()
     faults: tuple[FaultConfig, ...] = ()
+    bus: BusConfig = BusConfig()
 
     def with_controller(self, **changes: Any) -> Scenario:
         """A copy with controller fields replaced (validated like a file)."""
@@ -387,6 +417,7 @@ _SECTIONS: dict[str, type] = {
     "emulator": EmulatorConfig,
     "protocol": ProtocolConfig,
     "limits": LimitsConfig,
+    "bus": BusConfig,
 }
 _TOP_KEYS = {"name", "description", "duration_s", "seed", "base", "disturbance", "best", "fault"}
 
@@ -409,6 +440,10 @@ def _check_value(cls: type, f: dataclasses.Field[Any], hint: Any, value: Any, wh
     elif hint is str:
         if not isinstance(value, str):
             raise ConfigError("expected a string", key=key, value=value)
+    elif hint == tuple[str, ...]:
+        if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+            raise ConfigError("expected a list of strings", key=key, value=value)
+        value = tuple(value)
     elif hint == tuple[float, ...]:
         if not isinstance(value, list | tuple) or not all(
             isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
@@ -563,6 +598,23 @@ def _check_consistency(s: Scenario) -> None:
             value=s.drive.odrive_node2,
         )
     c = s.controller
+    source = s.drive.angle_source
+    if source != "load" and s.drive.profile != "odrive":
+        raise ConfigError(
+            "a motor-side angle needs the odrive profile (its Get_Encoder_Estimates); "
+            f'drive.profile is "{s.drive.profile}"',
+            key="drive.angle_source",
+            value=source,
+            source=s.source,
+        )
+    if source == "motor" and c.drive != "dual":
+        raise ConfigError(
+            "the mean of both motors needs the dual drive (a disabled motor 2 floats in "
+            'its gap); use "motor1" or "load" with controller.drive = "single"',
+            key="drive.angle_source",
+            value=source,
+            source=s.source,
+        )
     ref = s.reference
     reach = abs(ref.offset_rad) + (abs(ref.amplitude_rad) if ref.kind != "constant" else 0.0)
     envelope = s.limits.angle_limit_rad

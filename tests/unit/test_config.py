@@ -91,3 +91,31 @@ def test_with_controller_validates():
     assert sc.with_controller(drive="single").controller.drive == "single"
     with pytest.raises(ConfigError, match="observer"):
         sc.with_controller(observer="magic")
+
+
+def test_a_motor_side_angle_needs_the_odrive_profile_and_the_mean_the_dual_drive():
+    paper = load_scenario("paper")
+    assert paper.drive.angle_source == "load"
+    odrive = paper.with_drive(profile="odrive", angle_source="motor")
+    assert odrive.drive.angle_source == "motor"
+    with pytest.raises(ConfigError, match=r"drive\.angle_source = 'motor': .*odrive profile") as e:
+        paper.with_drive(angle_source="motor")
+    assert e.value.key == "drive.angle_source"
+    assert "--angle-source 'motor1'" in str(
+        _raised(lambda: paper.with_drive(angle_source="motor1")).as_option("--angle-source")
+    )
+    with pytest.raises(ConfigError, match=r"drive\.angle_source = 'sideways': .*one of"):
+        paper.with_drive(angle_source="sideways")
+
+
+def test_the_mean_of_both_motors_is_refused_with_a_single_motor(tmp_path):
+    text = '[drive]\nprofile = "odrive"\nangle_source = "{}"\n[controller]\ndrive = "single"\n'
+    with pytest.raises(ConfigError, match=r"drive\.angle_source = 'motor': .*dual drive"):
+        load_scenario(_write(tmp_path, text.format("motor")))
+    assert load_scenario(_write(tmp_path, text.format("motor1"))).drive.angle_source == "motor1"
+
+
+def _raised(fn) -> ConfigError:
+    with pytest.raises(ConfigError) as e:
+        fn()
+    return e.value

@@ -299,12 +299,15 @@ def test_frames_out_heartbeat_100_ms_and_encoder_estimates_10_ms_after_enc_pos()
         seen = client.read(out)
         if ("Estimates", 1) in seen:
             gear = rig.gear
-            # Rotor angle [turns] in the motor's own sense; motor 2 is mirrored.
+            # Rotor angle [turns] in the motor's own sense; motor 2 is mirrored. The
+            # angle is a motor encoder's (encoder.counts_per_rev per turn, the middle
+            # of its count), the speed is not quantized.
+            cpr = rig.cpr
             expect1 = (gear * x[S.THETA_M1] / TWO_PI, gear * x[S.OMEGA_M1] / TWO_PI)
             expect2 = (-gear * x[S.THETA_M2] / TWO_PI, -gear * x[S.OMEGA_M2] / TWO_PI)
             for node, expect in ((1, expect1), (2, expect2)):
                 est = seen["Estimates", node]
-                assert est.pos_turns == pytest.approx(expect[0], rel=1e-6, abs=1e-6)
+                assert est.pos_turns == (math.floor(expect[0] * cpr) + 0.5) / cpr
                 assert est.vel_turns_s == pytest.approx(expect[1], rel=1e-6, abs=1e-5)
     moving = [
         client.read(out)["Estimates", 1].vel_turns_s for k, out, _ in timeline[-5:] if k % 10 == 0
@@ -317,6 +320,42 @@ def test_frames_out_heartbeat_100_ms_and_encoder_estimates_10_ms_after_enc_pos()
         "Axis2_Heartbeat": 3,
         "Axis2_Get_Encoder_Estimates": 26,
     }
+
+
+@pytest.mark.parametrize("timing", ["lockstep", "realtime"])
+def test_a_motor_side_angle_source_gets_the_estimates_with_every_encoder_sample(timing: str):
+    """drive.angle_source motor: both axes' estimates every period, after ENC_POS, drive 2's
+    first (drive 1's starts the controller's cycle), of the same plant sample."""
+    sc = scenario().with_drive(profile="odrive", angle_source="motor")
+    rig = Rig(sc, CODEC, lockstep=timing == "lockstep", profile="odrive", release="start")
+    client = Client(rig)
+    client.arm(1)
+    client.arm(2)
+    est = [od.frame_id(n, OdriveCmd.GET_ENCODER_ESTIMATES) for n in NODES]
+    cpr, gear = rig.cpr, rig.gear
+    moved = 0.0
+    frames = rig.boundary()
+    for k in range(30):
+        x = rig.x.copy()
+        ids = [f.frame_id for f in frames]
+        assert ids[:3] == [ENC_POS, est[1], est[0]], k
+        assert ids.count(est[0]) == ids.count(est[1]) == 1  # none on the 10 ms grid too
+        seen = client.read(frames)
+        p1 = seen["Estimates", 1].pos_turns
+        p2 = seen["Estimates", 2].pos_turns
+        assert p1 == (math.floor(gear * x[S.THETA_M1] / TWO_PI * cpr) + 0.5) / cpr
+        assert p2 == (math.floor(-gear * x[S.THETA_M2] / TWO_PI * cpr) + 0.5) / cpr
+        # The mean of the two, through the gear, is the load angle (the preload's flanks).
+        mean = TWO_PI * (p1 - p2) / (2 * gear)
+        assert mean == pytest.approx(x[S.THETA], abs=2e-3)
+        moved = max(moved, abs(x[S.THETA] - sc.plant.initial_angle_rad))
+        client.torques(0.3, 0.05)
+        if timing == "lockstep":
+            frames = rig.step_period()
+        else:
+            rig.advance_to(rig.j + rig.n_sub)
+            frames = rig.boundary()
+    assert moved > 1e-3  # or the estimates check nothing
 
 
 def test_other_ids_are_ignored_and_counted():

@@ -13,9 +13,17 @@ from __future__ import annotations
 import pytest
 from test_supervisor import COUNTS0, SCENARIO, Rig, T  # type: ignore[import-not-found]
 
-from dadhil.node.supervisor import Output, Phase, SafeCause, Supervisor, SupervisorOptions
+from dadhil.node.supervisor import (
+    NO_READING,
+    Output,
+    Phase,
+    SafeCause,
+    Supervisor,
+    SupervisorOptions,
+)
 from dadhil.protocol import odrive
 from dadhil.protocol.codec import Codec
+from dadhil.protocol.encoder import TWO_PI, quantize
 from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
 
 CODEC = Codec.load()
@@ -152,3 +160,179 @@ def test_a_garbage_heartbeat_is_counted_not_a_crash() -> None:
         b.sup.on_frame(b.t, fid, b"\xff" * 3)
     assert b.sup.phase is Phase.SAFE and b.sup.safe is not None
     assert b.sup.safe.cause is SafeCause.E2E_BURST
+
+
+# ------------------------------------------- the motor-side angle (docs/design.md §4.8)
+
+GEAR = SCENARIO.plant.gear_ratio
+CPR = SCENARIO.encoder.counts_per_rev
+THETA0 = SCENARIO.plant.initial_angle_rad
+EST = OdriveCmd.GET_ENCODER_ESTIMATES
+
+
+def motor_turns(theta: float, offset: float) -> tuple[float, float]:
+    """Both axes' positions [turns] for load angle ``theta`` with the rotors ``offset`` rad
+    (load side) to either side: drive 1 ahead, drive 2 behind, and mirrored."""
+    return GEAR * (theta + offset) / TWO_PI, -GEAR * (theta - offset) / TWO_PI
+
+
+class MotorBench(Bench):
+    """A supervisor whose reading is the axes' estimates: drive 2's, then drive 1's, per period."""
+
+    def __init__(self, source: str = "motor", **opts: float) -> None:
+        self.scenario = ODRIVE.with_drive(angle_source=source)
+        base = {"duration_s": 0.05, "ramp_s": 0.005, "settle_s": 0.002, **opts}
+        self.sup = Supervisor(self.scenario, SupervisorOptions(**base), codec=CODEC)  # type: ignore[arg-type]
+        self.rig = Rig()
+        self.t = 0.0
+        self.outputs = [self.sup.start(0.0)]
+        self.turns = motor_turns(THETA0, 0.021)  # preloaded: each rotor on its flank
+
+    def estimates(self, node: int, data: bytes, bus_time: float | None = None) -> Output:
+        out = self.sup.on_frame(self.t, odrive.frame_id(node, EST), data, bus_time)
+        self.outputs.append(out)
+        return out
+
+    def tick(self, dt: float = T, drive2: bool = True) -> Output:
+        self.t += dt
+        p1, p2 = self.turns
+        if drive2:
+            self.estimates(5, odrive.encoder_estimates(p2, 0.0))
+        return self.estimates(3, odrive.encoder_estimates(p1, 0.0))
+
+
+def test_the_motor_source_is_the_mean_of_both_rotors_through_the_gear() -> None:
+    b = MotorBench(duration_s=1.0)
+    b.to_running()
+    theta = 0.2
+    b.turns = motor_turns(theta, 0.0213)  # +-alpha and a mesh deflection: cancelled
+    out = b.tick()
+    assert out.cycle is not None and out.commands is not None
+    assert out.cycle.counts == quantize(theta, CPR)
+    # Drive 2 turning forward moves the load backwards (mirrored mount).
+    p1, p2 = b.turns
+    b.turns = (p1, p2 + 0.01)
+    out = b.tick()
+    assert out.cycle is not None
+    assert out.cycle.counts == quantize(theta - 0.5 * 0.01 * TWO_PI / GEAR, CPR)
+
+
+def test_motor1_is_drive_1_alone_off_by_its_flank() -> None:
+    b = MotorBench("motor1", duration_s=1.0)
+    b.to_running()
+    b.turns = motor_turns(0.2, 0.02)
+    out = b.tick(drive2=False)
+    assert out.cycle is not None
+    assert out.cycle.counts == quantize(0.22, CPR)  # drive 1's flank: + alpha
+
+
+def test_with_the_motor_source_enc_pos_is_only_a_witness() -> None:
+    b = MotorBench(duration_s=1.0)
+    b.to_running()
+    k_run = b.sup._k_run
+    out = b.sup.on_frame(b.t, CODEC.frame_id("ENC_POS"), b.rig.encoder(COUNTS0 + 3))
+    assert out.commands is None and out.cycle is None and b.sup._k_run == k_run
+    out = b.tick()
+    assert out.cycle is not None and out.cycle.counts == quantize(THETA0, CPR)
+    b.tick()  # no ENC_POS in this period
+    assert b.sup.load_witness[-2:] == [(k_run, COUNTS0 + 3), (k_run + 1, NO_READING)]
+    # Drive 2's estimates alone start nothing either.
+    assert b.estimates(5, odrive.encoder_estimates(0.0, 0.0)).commands is None
+
+
+def test_the_motor_source_filters_pass_the_estimates() -> None:
+    from dadhil.node.supervisor import can_filters
+
+    ids = {f["can_id"] for f in can_filters(CODEC, ODRIVE.with_drive(angle_source="motor"))}
+    assert {odrive.frame_id(n, EST) for n in NODES} <= ids
+    ids1 = {f["can_id"] for f in can_filters(CODEC, ODRIVE.with_drive(angle_source="motor1"))}
+    assert odrive.frame_id(3, EST) in ids1 and odrive.frame_id(5, EST) not in ids1
+    assert not {odrive.frame_id(n, EST) for n in NODES} & {
+        f["can_id"] for f in can_filters(CODEC, ODRIVE)
+    }  # the load source does not read them
+
+
+def test_drive_1_estimates_silent_is_the_encoder_timeout() -> None:
+    b = MotorBench(duration_s=1.0)
+    b.to_running()
+    b.tick()
+    last = b.t
+    while b.t - last <= 3 * T:
+        b.t += T / 4
+        out = b.sup.on_timer(b.t, bus_idle=True)
+    assert b.sup.phase is Phase.SAFE and b.sup.safe is not None
+    assert b.sup.safe.cause is SafeCause.ENCODER_TIMEOUT
+    assert "Get_Encoder_Estimates of DRV1 (ODrive node 3)" in b.sup.safe.detail
+    assert [odrive.parse_set_input_torque(d) for _, c, d in split(out) if c == 0x0E] == [0, 0]
+
+
+def test_drive_2_estimates_silent_is_the_encoder_timeout_too() -> None:
+    b = MotorBench(duration_s=1.0)
+    b.to_running()
+    for _ in range(2):
+        assert b.tick(drive2=False).cycle is not None  # within the timeout: its latest
+    b.tick(drive2=False, dt=1.5 * T)  # 3.5 periods: too old to average
+    assert b.sup.phase is Phase.SAFE and b.sup.safe is not None
+    assert b.sup.safe.cause is SafeCause.ENCODER_TIMEOUT
+    assert "DRV2 (ODrive node 5)" in b.sup.safe.detail
+
+
+def test_a_silent_axis_by_bus_time_is_the_encoder_timeout() -> None:
+    b = MotorBench(duration_s=1.0)
+    b.to_running()
+    p1, p2 = b.turns
+    b.t += T
+    b.estimates(5, odrive.encoder_estimates(p2, 0.0))
+    b.estimates(3, odrive.encoder_estimates(p1, 0.0), bus_time=100.0)
+    b.t += T  # read at once, but sent 5 periods after the last: the axis was silent
+    b.estimates(5, odrive.encoder_estimates(p2, 0.0))
+    b.estimates(3, odrive.encoder_estimates(p1, 0.0), bus_time=100.0 + 5 * T)
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_TIMEOUT
+    assert "of bus time" in b.sup.safe.detail and "encoder_msg_rate_ms = 1" in b.sup.safe.detail
+
+
+NAN = float("nan")
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        bytes.fromhex("0000c07f00000000"),  # pos NaN (float32)
+        bytes.fromhex("000000000000807f"),  # vel +inf
+        odrive.encoder_estimates(1e30, 0.0),  # finite, but no angle ENC_POS could carry
+        b"\x00" * 7,  # DLC 7
+        b"",
+    ],
+)
+@pytest.mark.parametrize("node", [3, 5])
+def test_a_bad_estimate_is_rejected_never_a_crash_and_a_burst_is_safe(
+    data: bytes, node: int
+) -> None:
+    b = MotorBench(duration_s=1.0)
+    b.to_running()
+    good = b.tick()
+    assert good.cycle is not None
+    k_run = b.sup._k_run
+    b.t += T
+    out = b.estimates(node, data)
+    assert out.cycle is None and b.sup._k_run == k_run  # no control step on it
+    if node == 3:  # the cycle's frame: answered with the commands held
+        assert out.commands is not None
+        torques = [odrive.parse_set_input_torque(d) for _, c, d in split(out) if c == 0x0E]
+        assert torques == [pytest.approx(good.cycle.tau1), pytest.approx(good.cycle.tau2)]
+    assert b.sup.estimates_rejected == 1 and b.sup.phase is Phase.RUNNING
+    for _ in range(4):  # the E2E burst rule: 5 rejected within 100 ms
+        b.t += T
+        b.estimates(node, data)
+    assert b.sup.phase is Phase.SAFE and b.sup.safe is not None
+    assert b.sup.safe.cause is SafeCause.E2E_BURST
+
+
+def test_a_rejected_drive_2_estimate_keeps_its_last_good_one() -> None:
+    b = MotorBench(duration_s=1.0)
+    b.to_running()
+    b.tick()
+    b.t += T
+    b.estimates(5, bytes.fromhex("0000c07f00000000"))
+    out = b.estimates(3, odrive.encoder_estimates(b.turns[0], 0.0))
+    assert out.cycle is not None and out.cycle.counts == quantize(THETA0, CPR)

@@ -44,11 +44,18 @@ from dadhil.bus.shell import (
     OneLineParser,
     add_bus_arguments,
     add_host_arguments,
+    apply_rig_bus,
     bus_kwargs,
     number,
     open_bus,
 )
-from dadhil.config import Scenario, builtin_scenarios, fault_help, load_scenario
+from dadhil.config import (
+    ANGLE_SOURCES,
+    Scenario,
+    builtin_scenarios,
+    fault_help,
+    load_scenario,
+)
 from dadhil.errors import ConfigError, DadhilError
 
 
@@ -265,6 +272,18 @@ def _run_scenario(args: argparse.Namespace) -> Scenario:
     scenario = load_scenario(args.scenario).with_emulator(timing=args.timing)
     if args.profile:
         scenario = scenario.with_drive(profile=args.profile)
+    if args.angle_source:
+        try:
+            scenario = scenario.with_drive(angle_source=args.angle_source)
+        except ConfigError as exc:
+            raise exc.as_option("--angle-source") from None
+    if args.torque_limit is not None:
+        try:
+            scenario = scenario.with_drive(torque_limit_nm=args.torque_limit)
+        except ConfigError as exc:
+            if exc.key == "drive.torque_limit_nm":
+                raise exc.as_option("--torque-limit") from None
+            raise ConfigError(f"--torque-limit {args.torque_limit:g}: {exc}") from None
     try:
         return scenario.with_loop(rate_hz=args.rate)
     except ConfigError as exc:
@@ -283,10 +302,11 @@ def _controller_bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
 def cmd_run(args: argparse.Namespace) -> int:
     from dadhil.node.loop import LoopOptions, run_controller
 
+    scenario = _run_scenario(args)
+    apply_rig_bus(args, scenario.bus)
     _check_run_args(args)
     _check_outputs(args)
     record = record_options(args)
-    scenario = _run_scenario(args)
     options = LoopOptions.for_run(
         scenario,
         duration_s=args.duration,
@@ -430,6 +450,11 @@ _HEAVY_COMMANDS = {
         "add_report_command",
         "figures and a summary of a recorded run",
     ),
+    "sweep": (
+        "dadhil.app.sweep",
+        "add_sweep_command",
+        "robustness study: a Monte Carlo or grid of truth plants on Dask",
+    ),
     "check": (
         "dadhil.app.check",
         "add_check_command",
@@ -484,7 +509,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
             formatter_class=argparse.RawDescriptionHelpFormatter,
             epilog=fault_help() if name == "hil" else None,
         )
-        add_bus_arguments(p, required=name == "run")
+        add_bus_arguments(p)  # run: or the scenario's [bus], or python-can's own config
         add_host_arguments(p)
         p.add_argument("--scenario", default="paper", help=scen_help)
         p.add_argument(
@@ -517,6 +542,20 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
             choices=("dadhil", "odrive"),
             help="the drives' protocol: dadhil (our DBC, E2E) or odrive (CAN Simple 0.6); "
             "default: the scenario's [drive] profile",
+        )
+        p.add_argument(
+            "--angle-source",
+            choices=ANGLE_SOURCES,
+            help="the controller's load angle: load (ENC_POS), motor (mean of both ODrive "
+            "axes' estimates, through the gear) or motor1 (drive 1's); odrive only; "
+            "default: the scenario's [drive] angle_source",
+        )
+        p.add_argument(
+            "--torque-limit",
+            type=number(0, lo_open=True),
+            metavar="NM",
+            help="clamp every drive command at NM (motor side; the scenario's "
+            "drive.torque_limit_nm): a first run on a new rig with a low one",
         )
         p.add_argument("--json", metavar="OUT.json", help="write the summary")
         add_record_arguments(p)

@@ -214,6 +214,10 @@ class LoopSummary:
     metrics: dict[str, Any]  # dadhil.control.metrics over the RUNNING cycles (empty: none)
     timing: LoopTiming | None
     recording: RecorderStats | None = None  # with --record / --foxglove
+    angle_source: str = "load"  # [drive] angle_source: what the controller read
+    # Whose angle the metrics are of: "ENC_POS" (the load encoder), or "reading" (the
+    # controller's own, a motor-side one when no load encoder was on the bus).
+    tracking_of: str = "ENC_POS"
 
     def to_dict(self) -> dict[str, Any]:
         skip = ("metrics", "timing", "recording")
@@ -476,17 +480,19 @@ class ControlLoop:
         metrics: dict[str, Any] = {}
         timing = None
         period = sup.period
+        tracking_of = "ENC_POS" if sup.angle_source == "load" else "reading"
         if n:
-            counts = lg.counts[:n]
-            valid = counts != NO_READING
             t = lg.k[:n] * period
-            ref = np.array([sup.controller.reference(tk)[0] for tk in t])
-            theta = np.array(
-                [counts_to_rad(int(c), sc.encoder.counts_per_rev) for c in counts[valid]]
-            )
-            metrics = scenario_metrics(
-                sc, t[valid], theta - ref[valid], until_s=sup.options.duration_s
-            )
+            metrics = self._tracking(lg.k[:n], lg.counts[:n])
+            witness = sup.load_witness
+            if sup.angle_source != "load" and any(c != NO_READING for _, c in witness):
+                # A motor-side reading hides the backlash: the load encoder, still on the
+                # bus as a witness, says how the load tracked; the reading's own figure too.
+                reading_rmse = metrics.get("rmse_rad")
+                ks, cs = (np.array(column, dtype=np.int64) for column in zip(*witness, strict=True))
+                metrics = self._tracking(ks, cs)
+                metrics["reading_rmse_rad"] = reading_rmse
+                tracking_of = "ENC_POS"
             timing = self._timing(n, period, float(t[-1] + period))
         last = sup.last_encoder_at
         return LoopSummary(
@@ -507,7 +513,19 @@ class ControlLoop:
             metrics=metrics,
             timing=timing,
             recording=recording,
+            angle_source=sup.angle_source,
+            tracking_of=tracking_of,
         )
+
+    def _tracking(self, k: np.ndarray, counts: np.ndarray) -> dict[str, Any]:
+        """dadhil.control.metrics of readings ``counts`` at cycles ``k`` (NO_READING left out)."""
+        sup = self.supervisor
+        cpr = self.scenario.encoder.counts_per_rev
+        valid = counts != NO_READING
+        t = k[valid] * sup.period
+        ref = np.array([sup.controller.reference(tk)[0] for tk in t])
+        theta = np.array([counts_to_rad(int(c), cpr) for c in counts[valid]])
+        return scenario_metrics(self.scenario, t, theta - ref, until_s=sup.options.duration_s)
 
     def _timing(self, n: int, period: float, duration_s: float) -> LoopTiming:
         lg = self.log

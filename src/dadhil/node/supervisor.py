@@ -38,6 +38,20 @@ Cycles
     encoder frames (plant time, so lockstep runs keep it in step), after the
     commands, and from the timer when no encoder frame comes.
 
+Angle source (``[drive] angle_source``, docs/design.md §4.8)
+    ``load`` (the default): ENC_POS is the reading and starts every cycle, as
+    above. ``motor`` / ``motor1`` (the ``odrive`` profile): drive 1's
+    Get_Encoder_Estimates starts every cycle instead, and the reading is the
+    load angle of the rotors, in counts of the ``[encoder]`` resolution:
+    ``theta = (2 pi / N) (p1 - p2) / 2`` for ``motor`` (p1, p2 the axes'
+    positions in turns, drive 2 mirrored; drive 2's latest estimate), or
+    ``2 pi p1 / N`` for ``motor1``. The estimates carry no alive counter: no
+    frame is learnt lost, and the encoder timeout (both axes for ``motor``) is
+    the only rule on their timing. A non-finite estimate, or an angle beyond
+    ENC_POS's 32-bit range, is rejected like a bad frame. ENC_POS, when it
+    comes, is a witness only: its reading is kept per RUNNING cycle
+    (:attr:`Supervisor.load_witness`) for the tracking figures.
+
 Limits: one controller, two drives, one encoder. Nothing here raises for a
 frame from the bus: a bad frame is counted and may lead to SAFE.
 """
@@ -48,6 +62,7 @@ import enum
 import logging
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -65,6 +80,7 @@ from dadhil.protocol.codec import (
     EstopReason,
     FrameError,
     Node,
+    SignalValueError,
     fault_names,
 )
 
@@ -216,10 +232,19 @@ def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str
     """
     filters = codec.receiver("CTRL").can_filters()
     if scenario is not None and scenario.drive.profile == "odrive":
-        for node in (scenario.drive.odrive_node1, scenario.drive.odrive_node2):
-            fid = odrive.frame_id(node, odrive.OdriveCmd.HEARTBEAT)
+        drive = scenario.drive
+        nodes = (drive.odrive_node1, drive.odrive_node2)
+        fids = [odrive.frame_id(node, odrive.OdriveCmd.HEARTBEAT) for node in nodes]
+        if drive.angle_source != "load":  # the reading: drive 1's estimates (and drive 2's)
+            used = nodes if drive.angle_source == "motor" else nodes[:1]
+            fids += [odrive.frame_id(n, odrive.OdriveCmd.GET_ENCODER_ESTIMATES) for n in used]
+        for fid in fids:
             filters.append({"can_id": fid, "can_mask": 0x7FF, "extended": False})
     return filters
+
+
+_INT32 = 2**31
+"""A reading must fit ENC_POS's Position (32-bit signed counts), whatever its source."""
 
 
 def _odrive_torque(tau: float, _mode: int) -> bytes:
@@ -307,8 +332,34 @@ class Supervisor:
                 codec.frame_id("DRV1_STATUS"): self._status1,
                 codec.frame_id("DRV2_STATUS"): self._status2,
             }
+        # The angle source (docs/design.md §4.8): which frame starts a cycle and
+        # carries the reading. ENC_POS's flat RUNNING path only for the load encoder.
+        self.angle_source = scenario.drive.angle_source
+        self._fast_id = self._enc_id
+        self._reading_name = "ENC_POS"
+        reading: dict[int, Callable[[float, bytes | bytearray, float | None], Output | None]]
+        reading = {self._enc_id: self._encoder_frame}
+        self.load_witness: list[tuple[int, int]] = []  # (k, ENC_POS counts) per RUNNING cycle
+        self._witness = NO_READING  # ENC_POS counts since the last cycle (motor source)
+        self._est2: float | None = None  # drive 2's latest position [turns]
+        self._est2_at: float | None = None
+        self.estimates_rejected = 0
+        self._dual_estimates = self.angle_source == "motor"
+        if self.angle_source != "load":
+            n1, n2 = self.odrive_nodes
+            est = odrive.OdriveCmd.GET_ENCODER_ESTIMATES
+            self._fast_id = -1  # no frame takes ENC_POS's flat path
+            self._reading_name = f"Get_Encoder_Estimates of DRV1 (ODrive node {n1})"
+            self._est1_id = odrive.frame_id(n1, est)
+            # counts per turn of each rotor, in the load's sense (motor 2 mirrored)
+            gear = scenario.plant.gear_ratio
+            cpr = scenario.encoder.counts_per_rev
+            self._counts_per_turn = cpr / gear
+            reading = {self._enc_id: self._witness_frame, self._est1_id: self._estimates1}
+            if self._dual_estimates:
+                reading[odrive.frame_id(n2, est)] = self._estimates2
         self._dispatch = {
-            self._enc_id: self._encoder_frame,
+            **reading,
             **status,
             codec.frame_id("ESTOP"): self._estop_frame,
         }
@@ -364,7 +415,7 @@ class Supervisor:
         ``bus_time``: when the frame was on the bus (its bus timestamp, any
         clock, seconds), None when the interface gives none worth trusting.
         """
-        if frame_id == self._enc_id and self.phase is _RUNNING:
+        if frame_id == self._fast_id and self.phase is _RUNNING:
             return self._running_encoder(t, data, bus_time)
         handler = self._dispatch.get(frame_id)
         if handler is None:
@@ -446,10 +497,14 @@ class Supervisor:
                 self._enter_safe(
                     t,
                     SafeCause.START_TIMEOUT,
-                    f"no ENC_POS frame within {opt.start_timeout_s:g} s: "
+                    f"no {self._reading_name} frame within {opt.start_timeout_s:g} s: "
                     "is the emulator or rig on this bus?",
                 )
             return p.output()
+        what = self._reading_name
+        if self._dual_estimates and self._drive2_reading_at() < last:
+            last = self._drive2_reading_at()
+            what = f"Get_Encoder_Estimates of DRV2 (ODrive node {self.odrive_nodes[1]})"
         first = self.first_encoder_at
         if (
             self.phase in (Phase.INIT, Phase.READY)
@@ -472,10 +527,16 @@ class Supervisor:
             self._enter_safe(
                 t,
                 SafeCause.ENCODER_TIMEOUT,
-                f"encoder timeout: no valid ENC_POS for {(t - last) * 1e3:.1f} ms "
+                f"encoder timeout: no valid {what} for {(t - last) * 1e3:.1f} ms "
                 f"({opt.encoder_timeout_periods:g} periods)",
             )
         return p.output()
+
+    def _drive2_reading_at(self) -> float:
+        """When drive 2's estimates last came (``motor``; before any: drive 1's first)."""
+        at = self._est2_at if self._est2_at is not None else self.first_encoder_at
+        assert at is not None
+        return at
 
     def deadline(self) -> float:
         """The latest shell time at which :meth:`on_timer` must run next."""
@@ -489,6 +550,8 @@ class Supervisor:
             if self.started_at is not None:
                 due = min(due, self.started_at + opt.start_timeout_s + 1e-4)
             return due
+        if self._dual_estimates:
+            last = min(last, self._drive2_reading_at())
         due = min(due, last + self.encoder_timeout_s + 1e-4)
         if self.phase in (Phase.INIT, Phase.READY) and self.first_encoder_at is not None:
             due = min(due, self.first_encoder_at + opt.arm_timeout_s + 1e-4)
@@ -604,6 +667,110 @@ class Supervisor:
         if self.phase is not _SAFE:
             return self._cycle(t, counts, lost)
         return None
+
+    # -------------------------------------------- motor-side angle (docs/design.md §4.8)
+
+    def _estimates1(
+        self, t: float, data: bytes | bytearray, bus_time: float | None
+    ) -> Output | None:
+        """Drive 1's Get_Encoder_Estimates: one cycle, as ENC_POS is with the load source.
+
+        A rejected frame is answered with the commands held, without a control
+        step (as a rejected ENC_POS is); the bus time since the last one says
+        whether the axis was silent beyond the timeout (there is no counter).
+        """
+        name = self._reading_name
+        try:
+            pos1 = odrive.parse_encoder_estimates(data, self._est1_id).pos_turns
+            counts: int | None = self._motor_counts(pos1)
+        except FrameError as exc:
+            self.estimates_rejected += 1
+            self._reject(t, name, exc)
+            if self.phase not in _QUIET:
+                self._hold()
+            return None
+        last_bus = self.last_encoder_bus
+        self._encoder_tick(t, bus_time)
+        ph = self.phase
+        if ph is _SAFE:
+            return None
+        if ph is not _INIT and ph is not _STOPPED:
+            silent = None
+            if (
+                bus_time is not None
+                and last_bus is not None
+                and bus_time - last_bus > self.encoder_timeout_s
+            ):
+                silent = (name, bus_time - last_bus, "of bus time")
+            if self._dual_estimates and t - self._drive2_reading_at() > self.encoder_timeout_s:
+                node2 = self.odrive_nodes[1]
+                silent = (
+                    f"Get_Encoder_Estimates of DRV2 (ODrive node {node2})",
+                    t - self._drive2_reading_at(),
+                    "",
+                )
+            if silent is not None:
+                what, gap, clock = silent
+                self._enter_safe(
+                    t,
+                    SafeCause.ENCODER_TIMEOUT,
+                    f"encoder timeout: {what} silent for {gap * 1e3:.1f} ms{' ' if clock else ''}"
+                    f"{clock} ({self.options.encoder_timeout_periods:g} periods; the axes "
+                    f"must send them every period: encoder_msg_rate_ms = {self.period * 1e3:g})",
+                )
+                return None
+        if self._dual_estimates and self._est2 is None:
+            counts = None  # no reading of drive 2 yet (INIT): nothing to average
+        k = self._k_run
+        out = self._cycle(t, counts, 0)
+        if ph is _RUNNING:  # this was a control cycle: its witness
+            self.load_witness.append((k, self._witness))
+            self._witness = NO_READING
+        return out
+
+    def _estimates2(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
+        """Drive 2's Get_Encoder_Estimates: kept for the next cycle (source ``motor``)."""
+        fid = odrive.frame_id(self.odrive_nodes[1], odrive.OdriveCmd.GET_ENCODER_ESTIMATES)
+        try:
+            pos2 = odrive.parse_encoder_estimates(data, fid).pos_turns
+            self._check_counts(-pos2 * self._counts_per_turn, fid)
+        except FrameError as exc:
+            self.estimates_rejected += 1
+            self._reject(
+                t, f"Get_Encoder_Estimates of DRV2 (ODrive node {self.odrive_nodes[1]})", exc
+            )
+            return
+        self._est2 = pos2
+        self._est2_at = t
+
+    def _motor_counts(self, pos1: float) -> int:
+        """The reading of drive 1's position [turns] (and drive 2's latest), in load counts.
+
+        Rotor i's load angle is ``2 pi p_i / N`` in its own sense; motor 2 is mounted
+        mirrored, so the load's sense is ``-p2``. The mean of the two cancels the
+        half gap while the preload holds them on opposite flanks.
+        """
+        x = pos1 * self._counts_per_turn
+        if self._dual_estimates and self._est2 is not None:
+            x = 0.5 * (x - self._est2 * self._counts_per_turn)
+        self._check_counts(x, self._est1_id)
+        return math.floor(x)
+
+    @staticmethod
+    def _check_counts(x: float, fid: int) -> None:
+        if not -_INT32 <= x < _INT32:
+            raise SignalValueError(
+                "Get_Encoder_Estimates", fid, f"angle of {x:.6g} counts beyond ENC_POS's range"
+            )
+
+    def _witness_frame(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
+        """ENC_POS with a motor-side source: the load encoder's reading, for the figures only."""
+        try:
+            counts, _vel, _status = self._unpack_enc(data)
+        except FrameError as exc:
+            self._reject(t, "ENC_POS", exc)
+            return
+        self._witness = counts
 
     def _status1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
         self._status(t, 0, data)
