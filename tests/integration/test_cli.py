@@ -195,3 +195,36 @@ def test_hil_tolerates_host_stalls_by_default_and_says_so(tmp_path):
     data = json.loads(out.read_text())
     assert data["encoder_timeout_us"] == pytest.approx(25_000)
     assert "dadhil hil's default" in data["encoder_timeout"]
+
+
+def test_torque_limit_clamps_every_command_on_the_bus(tmp_path):
+    """``--torque-limit``: no drive command above it, read from the recording with
+    cantools and the DBC (not our decoder); a limit at or below the preload is refused."""
+    import cantools
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    rec = tmp_path / "run.mcap"
+    p = run("hil", "--timing", "lockstep", "--duration", "2", "--torque-limit", "0.08",
+            "--quiet", "--record", str(rec))  # fmt: skip
+    assert p.returncode in (0, 1), p.stderr  # 0.03 N m of net torque may not hold the sine
+    db = cantools.database.load_file("dbc/dadhil.dbc")
+    ids = {db.get_message_by_name(n).frame_id for n in ("DRV1_CMD", "DRV2_CMD")}
+    ros2 = DecoderFactory()
+    torques = []
+    with rec.open("rb") as f:
+        for schema, channel, message in make_reader(f).iter_messages():
+            if channel.message_encoding != "cdr":
+                continue
+            decode = ros2.decoder_for("cdr", schema)
+            assert decode is not None
+            frame = decode(message.data)
+            if frame.id in ids and frame.header.frame_id.endswith(" tx"):
+                data = bytes(frame.data)[: frame.dlc]
+                torques.append(db.decode_message(frame.id, data)["Torque"])
+    assert len(torques) > 2000
+    assert max(torques) <= 0.08 + 1e-3  # the DBC's torque resolution
+    assert max(torques) >= 0.079  # it saturated: the limit was what bound it
+    bad = run("hil", "--torque-limit", "0.05", "--quiet")
+    assert bad.returncode == 2
+    assert bad.stderr.count("\n") == 1 and "--torque-limit 0.05" in bad.stderr, bad.stderr
