@@ -9,13 +9,8 @@ realtime runs use the unixcan frame timestamps (the sender's clock at send).
 from __future__ import annotations
 
 import itertools
-import json
-import os
 import queue
 import shutil
-import signal
-import subprocess
-import sys
 import tempfile
 import threading
 import time
@@ -26,9 +21,9 @@ from typing import Any
 
 import can
 import pytest
+from emulator_process import Emulator, assert_clean_exit, start_emulator
 
 from dadhil.protocol.codec import Codec, CrcError, DriveFault, DriveMode, DriveState
-from firmware_sim.summary import EmulatorSummary
 
 pytestmark = pytest.mark.integration
 
@@ -119,43 +114,8 @@ class Client:
         self.bus.shutdown()
 
 
-@dataclass
-class Emulator:
-    proc: subprocess.Popen[str]
-    summary_path: Path
-    returncode: int | None = None
-    stdout: str = ""
-    stderr: str = ""
-    summary: dict[str, Any] = field(default_factory=dict)  # the --json object, as written
-    typed: EmulatorSummary | None = None  # the same, read back as the HIL parent does
-
-    def finish(self, sig: int | None = signal.SIGTERM, timeout: float = 30.0) -> Emulator:
-        if sig is not None and self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        self.stdout, self.stderr = self.proc.communicate(timeout=timeout)
-        self.returncode = self.proc.returncode
-        if self.summary_path.exists():
-            self.summary = json.loads(self.summary_path.read_text())
-            self.typed = EmulatorSummary.from_dict(self.summary)
-            assert self.typed.to_dict() == self.summary  # nothing lost on the way back
-        return self
-
-
-@pytest.fixture
-def bus_dir() -> Iterator[str]:
-    # Short path: a unixcan socket path must stay under 108 bytes.
-    base = tempfile.mkdtemp(prefix="dht")
-    yield base
-    shutil.rmtree(base, ignore_errors=True)
-
-
 def start(base: str, channel: str, *args: str) -> Emulator:
-    summary = Path(base) / f"{channel}-summary.json"
-    env = {**os.environ, "DADHIL_UNIXCAN_DIR": base}
-    cmd = [sys.executable, "-m", "firmware_sim", "-i", "unixcan", "-c", channel]
-    cmd += ["--json", str(summary), *args]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    return Emulator(proc, summary)
+    return start_emulator(base, channel, *args)
 
 
 def scenario_file(base: str, name: str, text: str) -> str:
@@ -192,13 +152,6 @@ def run_lockstep(
 
 def statuses(client: Client, name: str) -> list[tuple[int, dict[str, Any]]]:
     return [(f.k, f.raw()) for f in client.of(name)]
-
-
-def assert_clean_exit(emulator: Emulator, base: str, channel: str) -> None:
-    assert emulator.returncode == 0, emulator.stderr
-    assert "firmware_sim summary" in emulator.stdout
-    assert emulator.typed is not None, "no --json summary"
-    assert not list((Path(base) / channel).glob("*.sock")), "the unixcan socket was not removed"
 
 
 # --------------------------------------------------------------------------- lockstep session

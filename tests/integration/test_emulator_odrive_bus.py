@@ -10,30 +10,24 @@ silent-client run is realtime, where a watchdog is a matter of the clock.
 from __future__ import annotations
 
 import itertools
-import json
 import math
-import os
 import queue
 import shutil
-import signal
-import subprocess
-import sys
 import tempfile
 import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any
 
 import can
 import pytest
+from emulator_process import Emulator, start_emulator
+from emulator_process import assert_clean_exit as assert_clean_emulator_exit
 
 from dadhil.config import load_scenario
 from dadhil.protocol import odrive as od
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode, OdriveCmd
-from firmware_sim.summary import EmulatorSummary
 
 pytestmark = pytest.mark.integration
 
@@ -129,54 +123,14 @@ class Master:
         self.bus.shutdown()
 
 
-@dataclass
-class Emulator:
-    proc: subprocess.Popen[str]
-    summary_path: Path
-    returncode: int | None = None
-    stdout: str = ""
-    stderr: str = ""
-    summary: dict[str, Any] = field(default_factory=dict)
-
-    def finish(self, sig: int | None = signal.SIGTERM, timeout: float = 30.0) -> Emulator:
-        if sig is not None and self.proc.poll() is None:
-            self.proc.send_signal(sig)
-        try:
-            self.stdout, self.stderr = self.proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.stdout, self.stderr = self.proc.communicate()
-        self.returncode = self.proc.returncode
-        if self.summary_path.exists():
-            self.summary = json.loads(self.summary_path.read_text())
-            typed = EmulatorSummary.from_dict(self.summary)
-            assert typed.to_dict() == self.summary  # nothing lost on the way back
-        return self
-
-
-@pytest.fixture
-def bus_dir() -> Iterator[str]:
-    # Short path: a unixcan socket path must stay under 108 bytes.
-    base = tempfile.mkdtemp(prefix="dho")
-    yield base
-    shutil.rmtree(base, ignore_errors=True)
-
-
 def start(base: str, channel: str, *args: str) -> Emulator:
-    summary = Path(base) / f"{channel}-summary.json"
-    env = {**os.environ, "DADHIL_UNIXCAN_DIR": base}
-    cmd = [sys.executable, "-m", "firmware_sim", "-i", "unixcan", "-c", channel]
-    cmd += ["--json", str(summary), "--profile", "odrive", *args]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    return Emulator(proc, summary)
+    return start_emulator(base, channel, "--profile", "odrive", *args)
 
 
 def assert_clean_exit(emulator: Emulator, base: str, channel: str) -> None:
-    assert emulator.returncode == 0, emulator.stderr
-    assert "firmware_sim summary: " in emulator.stdout
+    assert_clean_emulator_exit(emulator, base, channel)
     assert "(odrive drives)" in emulator.stdout
     assert emulator.summary["profile"] == "odrive"
-    assert not list((Path(base) / channel).glob("*.sock")), "the unixcan socket was not removed"
 
 
 # --------------------------------------------------------------------------- lockstep
