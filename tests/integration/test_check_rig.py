@@ -2,7 +2,9 @@
 
 Each test starts its own emulator on its own channel and base directory; the
 jog's judgements are medians of several steps, so host stalls (3-80 ms on the
-shared VM) move them little.
+shared VM) move them little. The ``odrive`` tests run the emulator's ODrive axes
+(``--profile odrive``) released by the check's RUNNING heartbeat, as
+``dadhil hil --profile odrive`` does.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -23,6 +25,7 @@ import pytest
 pytestmark = pytest.mark.integration
 
 JOG = ["--jog", "--torque-limit", "0.05", "--envelope-rad", "0.2"]
+ODRIVE_EMU = ["--profile", "odrive", "--odrive-nodes", "1,2", "--release", "running"]
 
 
 @pytest.fixture
@@ -46,10 +49,15 @@ def _emulator(base: str, channel: str, *extra: str) -> subprocess.Popen[str]:
     # the encoder's frames and both drives' status before a check listens.
     import can
 
+    from dadhil.protocol import odrive as od
     from dadhil.protocol.codec import Codec
 
     codec = Codec.load()
-    want = {codec.frame_id(n) for n in ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS")}
+    if "odrive" in extra:  # the axes' heartbeats instead of the drives' status
+        want = {codec.frame_id("ENC_POS")}
+        want |= {od.frame_id(n, od.OdriveCmd.HEARTBEAT) for n in (1, 2)}
+    else:
+        want = {codec.frame_id(n) for n in ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS")}
     heard: set[int] = set()
     with can.Bus(interface="unixcan", channel=channel, base_dir=base) as bus:
         deadline = time.monotonic() + 60
@@ -81,11 +89,20 @@ def _stop(proc: subprocess.Popen[str]) -> None:
             proc.communicate()
 
 
-def _run(base: str, tmp_path: Path, emu_args: list[str], args: list[str]):
+def _run(
+    base: str,
+    tmp_path: Path,
+    emu_args: list[str],
+    args: list[str],
+    before: Callable[[str, str], None] | None = None,
+):
+    """The emulator with ``emu_args``, ``before(base, channel)``, then the check with ``args``."""
     channel = f"k{os.getpid() % 10000}{len(list(tmp_path.parent.iterdir())) % 100}"
     proc = _emulator(base, channel, *emu_args)
     out = tmp_path / "check.json"
     try:
+        if before is not None:
+            before(base, channel)
         res = _check(base, channel, *args, json_out=out)
     finally:
         _stop(proc)
@@ -141,3 +158,95 @@ def test_jog_without_limits_is_bad_input(base: str) -> None:
     assert res.stderr.strip().splitlines() == [
         "dadhil: error: --jog needs --torque-limit NM and --envelope-rad RAD"
     ]
+
+
+# ------------------------------------------------------------------ the odrive profile
+
+
+def test_odrive_passive_on_a_correct_rig_passes(base: str, tmp_path: Path) -> None:
+    res, report = _run(base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", "--listen-s", "1.5"])
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert report["profile"] == "odrive"
+    items = _items(report)
+    assert items["ENC_POS"]["figures"]["count"] > 500, "or this test checks nothing"
+    assert "DRV1_STATUS" not in items
+    for name in ("DRV1 state", "DRV2 state"):
+        assert items[name]["verdict"] == "PASS", items[name]
+    # 15 Heartbeats in the window: a stalled host moves the count by a few (a WARN).
+    for name in ("DRV1 Heartbeat", "DRV2 Heartbeat"):
+        assert items[name]["verdict"] in ("PASS", "WARN"), items[name]
+        assert items[name]["figures"]["count"] >= 10, items[name]
+    assert items["DRV1 state"]["figures"]["state"] == "IDLE"
+
+
+def _estop_axis_1(base: str, channel: str) -> None:
+    """An earlier stop left axis 1 with ESTOP_REQUESTED latched (it stays IDLE)."""
+    import can
+
+    from dadhil.protocol import odrive as od
+
+    with can.Bus(interface="unixcan", channel=channel, base_dir=base) as bus:
+        fid = od.frame_id(1, od.OdriveCmd.ESTOP)
+        bus.send(can.Message(arbitration_id=fid, data=od.estop(), is_extended_id=False))
+    time.sleep(0.25)  # two Heartbeats report it
+
+
+def test_odrive_axis_error_at_start_fails_naming_it(base: str, tmp_path: Path) -> None:
+    res, report = _run(
+        base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", *JOG], before=_estop_axis_1
+    )
+    assert res.returncode == 1, res.stdout + res.stderr
+    items = _items(report)
+    state = items["DRV1 state"]
+    assert state["verdict"] == "FAIL" and "ESTOP_REQUESTED" in state["advice"]
+    assert "Clear_Errors" in state["advice"]
+    assert items["DRV2 state"]["verdict"] == "PASS"
+    # The jog never arms a drive in FAULT: it stops before anything moves.
+    assert items["jog"]["verdict"] == "FAIL" and "ESTOP_REQUESTED" in items["jog"]["advice"]
+    assert items["DRV1 sign"]["verdict"] == "SKIP"
+
+
+def test_odrive_jog_on_a_correct_rig_passes(base: str, tmp_path: Path) -> None:
+    res, report = _run(base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", *JOG])
+    assert res.returncode == 0, res.stdout + res.stderr
+    items = _items(report)
+    for name in ("DRV1 sign", "DRV2 sign", "backlash gap", "preload"):
+        assert items[name]["verdict"] == "PASS", items[name]
+    assert len(items["backlash gap"]["figures"]["measured_rad"]) >= 2
+    assert report["jog"]["stopped"] is None
+
+
+def test_odrive_jog_names_drive_2_on_a_miswired_rig(base: str, tmp_path: Path) -> None:
+    emu = [*ODRIVE_EMU, "--miswire-drive", "2"]
+    res, report = _run(base, tmp_path, emu, ["--profile", "odrive", *JOG])
+    assert res.returncode == 1, res.stdout + res.stderr
+    items = _items(report)
+    assert items["DRV1 sign"]["verdict"] == "PASS"
+    assert items["DRV2 sign"]["verdict"] == "FAIL"
+    assert "drive 2 sign is wrong" in items["DRV2 sign"]["advice"]
+    assert report["jog"]["stopped"] is None  # disarmed cleanly, no envelope trip
+
+
+def test_odrive_jog_names_the_gap_on_a_rig_with_twice_the_gap(base: str, tmp_path: Path) -> None:
+    rig = tmp_path / "gap2.toml"
+    rig.write_text('base = "paper"\nname = "gap2"\n[plant]\nbacklash_half_gap_rad = 0.04\n')
+    # The check's profile from the scenario's [drive] profile (no --profile).
+    ours = tmp_path / "odrive.toml"
+    ours.write_text('base = "paper"\nname = "paper-odrive"\n[drive]\nprofile = "odrive"\n')
+    emu = [*ODRIVE_EMU, "--scenario", str(rig)]
+    res, report = _run(base, tmp_path, emu, [*JOG, "--scenario", str(ours)])
+    assert res.returncode == 1, res.stdout + res.stderr
+    assert report["profile"] == "odrive"
+    items = _items(report)
+    assert items["DRV1 sign"]["verdict"] == "PASS"
+    assert items["backlash gap"]["verdict"] == "FAIL"
+    assert "overall: FAIL (backlash gap)" in res.stdout
+
+
+def test_odrive_nodes_on_dbc_ids_are_bad_input(base: str, tmp_path: Path) -> None:
+    rig = tmp_path / "node8.toml"
+    rig.write_text('base = "paper"\nname = "node8"\n[drive]\nodrive_node1 = 8\n')
+    res = _check(base, "nobus", "--profile", "odrive", "--scenario", str(rig))
+    assert res.returncode == 2
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "drive.odrive_node1 = 8" in lines[0] and "DRV1_CMD" in lines[0]

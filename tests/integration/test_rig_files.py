@@ -154,3 +154,38 @@ def test_dadhil_run_takes_the_slcan_rigs_bus_from_the_file(tmp_path: Path) -> No
     assert summary["cause"] is None and summary["phase"] == "STOPPED"
     assert 990 <= summary["cycles"] <= 1010
     assert summary["scenario"] == "rig-slcan-odrive"
+
+
+def test_dadhil_check_listens_on_the_slcan_rigs_bus_from_the_file(tmp_path: Path) -> None:
+    """``dadhil check --scenario rigs/slcan-odrive.toml -c PTY``: the preflight over
+    python-can's slcan (interface and kwargs from the file) hears the encoder and both
+    ODrive axes of the emulator behind an emulated adapter."""
+    base = tmp_path / "bus"
+    base.mkdir(mode=0o700)
+    env = {**os.environ, "DADHIL_UNIXCAN_DIR": str(base)}
+    rig = str(ROOT / "rigs" / "slcan-odrive.toml")
+    emu = subprocess.Popen(
+        [PY, "-m", "firmware_sim", "-i", "unixcan", "-c", "chk", "--scenario", rig,
+         "--profile", "odrive", "--release", "running", "--log-level", "WARNING"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    out = tmp_path / "check.json"
+    try:
+        with _slcan_adapter(env, "chk") as tty:
+            res = subprocess.run(
+                [PY, "-m", "dadhil", "check", "--scenario", rig, "-c", tty, "--listen-s", "2",
+                 "--json", str(out)],
+                env=env, capture_output=True, text=True, timeout=180, check=False,
+            )  # fmt: skip
+    finally:
+        emu.terminate()
+        emu.wait(timeout=10)
+    assert res.returncode in (0, 1), res.stderr  # 1: a rate WARN/FAIL through the pty
+    report = json.loads(out.read_text())
+    assert report["profile"] == "odrive" and report["scenario"] == "rig-slcan-odrive"
+    items = {i["name"]: i for i in report["items"]}
+    assert items["ENC_POS"]["figures"]["count"] > 100, items["ENC_POS"]
+    for axis in ("DRV1", "DRV2"):  # both axes heard, IDLE, no error
+        assert items[f"{axis} Heartbeat"]["figures"]["count"] >= 10, items[f"{axis} Heartbeat"]
+        assert items[f"{axis} state"]["verdict"] == "PASS", items[f"{axis} state"]
+    assert items["other controller"]["verdict"] == "PASS"

@@ -1,22 +1,39 @@
-"""The pure judgements of ``dadhil check``, fed by hand (no bus, no clock)."""
+"""The pure parts of ``dadhil check``, fed by hand (no clock), and the shell's disarm.
+
+The ODrive link is checked against the emulator's axis model
+(:class:`firmware_sim.odrive.OdriveAxis`) as the other side of the protocol.
+"""
 
 from __future__ import annotations
 
 import math
+import time
+from pathlib import Path
 
+import can
+import cantools
 import pytest
 
 from dadhil.app.check import (
+    BusSession,
     CheckError,
     GapModel,
+    NativeLink,
+    OdriveLink,
+    Tally,
     Verdict,
+    axis_error_names,
     check_jog_limits,
+    check_profile,
+    drive_state_of,
     estimate_gap,
     excess_model,
+    judge_axis,
     judge_drive,
     judge_e2e,
     judge_gap,
     judge_other_controller,
+    judge_passive,
     judge_preload,
     judge_rate,
     judge_sign,
@@ -24,8 +41,15 @@ from dadhil.app.check import (
     still,
 )
 from dadhil.config import load_scenario
+from dadhil.protocol import odrive as od
+from dadhil.protocol.codec import Codec, DriveMode, DriveState
+from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
+from firmware_sim.odrive import OdriveAxis, OdriveTiming
 
 PAPER = load_scenario("paper")
+ODRIVE = PAPER.with_drive(profile="odrive")
+CODEC = Codec.load()
+ODRIVE_DBC = Path(__file__).resolve().parents[2] / "dbc" / "odrive-cansimple.dbc"
 
 
 def test_rate_not_heard_names_the_drive_and_the_bitrate() -> None:
@@ -112,3 +136,221 @@ def test_overall_fails_on_any_fail_only() -> None:
     items = [judge_drive(1, 1, 0), judge_drive(2, 0, 0)]  # PASS, WARN
     assert overall(items) is Verdict.PASS
     assert overall([*items, judge_sign(1, -0.04, 0.2)]) is Verdict.FAIL
+
+
+# ------------------------------------------------------------------ the odrive profile
+
+
+def test_odrive_cycle_times_are_the_dbc_s_and_the_emulator_s() -> None:
+    db = cantools.database.load_file(str(ODRIVE_DBC))
+    assert db.get_message_by_name("Heartbeat").cycle_time == od.HEARTBEAT_CYCLE_S * 1e3
+    estimates = db.get_message_by_name("Get_Encoder_Estimates").cycle_time
+    assert estimates == od.ENCODER_ESTIMATES_CYCLE_S * 1e3
+    assert OdriveTiming().heartbeat_rate_s == od.HEARTBEAT_CYCLE_S
+    assert OdriveTiming().encoder_rate_s == od.ENCODER_ESTIMATES_CYCLE_S
+
+
+def test_rate_allows_one_frame_at_the_window_s_edges() -> None:
+    # 0.5 s of a 10 Hz heartbeat holds 4 to 6 frames, whatever the phase.
+    for count in (4, 5, 6):
+        assert judge_rate("ENC_POS", count, 0.5, 0.1, 1_000_000).verdict is Verdict.PASS
+    assert judge_rate("ENC_POS", 3, 0.5, 0.1, 1_000_000).verdict is Verdict.WARN
+
+
+def _msg(fid: int, data: bytes) -> can.Message:
+    return can.Message(arbitration_id=fid, data=data, is_extended_id=False)
+
+
+def _listen_odrive(frames: list[can.Message], window_s: float = 1.0):
+    tally = Tally(CODEC, ODRIVE, 1_000_000)
+    for m in frames:
+        tally.add(m)
+    return tally.observation(window_s)
+
+
+def _odrive_rig_frames(error1: int = 0, state2: int = AxisState.IDLE) -> list[can.Message]:
+    """One second of a rig: ENC_POS at 1 kHz, both axes' Heartbeat at 10 Hz, estimates 100 Hz."""
+    enc = CODEC.encoder("ENC_POS", saturate=True)
+    out = [_msg(enc.frame_id, enc.pack(1000 + k % 2, 0.0, 0)) for k in range(1000)]
+    for node, err, st in ((1, error1, AxisState.IDLE), (2, 0, state2)):
+        beat = od.heartbeat(err, st)
+        out += [_msg(od.frame_id(node, OdriveCmd.HEARTBEAT), beat) for _ in range(10)]
+        est = od.encoder_estimates(0.1, 0.0)
+        out += [_msg(od.frame_id(node, OdriveCmd.GET_ENCODER_ESTIMATES), est) for _ in range(100)]
+    return out
+
+
+def test_passive_odrive_rig_passes_in_odrive_terms() -> None:
+    obs = _listen_odrive(_odrive_rig_frames())
+    items = {i.name: i for i in judge_passive(obs, CODEC, ODRIVE)}
+    assert obs.axes[1].heartbeats == 10 and obs.axes[2].estimates == 100, "or this checks nothing"
+    assert "DRV1_STATUS" not in items and "DRV1 Heartbeat" in items
+    for name in ("ENC_POS", "DRV1 Heartbeat", "DRV2 Heartbeat", "DRV1 state", "DRV2 state"):
+        assert items[name].verdict is Verdict.PASS, items[name]
+    assert "ODrive default 10 Hz" in items["DRV1 Heartbeat"].value
+    assert items["DRV2 encoder estimates"].verdict is Verdict.PASS
+    assert items["E2E"].verdict is Verdict.PASS  # ENC_POS, still E2E protected
+    assert items["other controller"].verdict is Verdict.PASS
+
+
+def test_passive_odrive_axis_error_names_its_flags_and_the_reset() -> None:
+    err = int(AxisError.WATCHDOG_TIMER_EXPIRED | AxisError.ESTOP_REQUESTED)
+    obs = _listen_odrive(_odrive_rig_frames(error1=err))
+    item = judge_axis(1, obs.axes[1], "can1")
+    assert item.verdict is Verdict.FAIL
+    assert "WATCHDOG_TIMER_EXPIRED|ESTOP_REQUESTED" in item.advice
+    assert "cansend can1 038#00" in item.advice and "clear_errors" in item.advice
+
+
+def test_passive_odrive_closed_loop_and_startup() -> None:
+    obs = _listen_odrive(_odrive_rig_frames(state2=AxisState.CLOSED_LOOP_CONTROL))
+    assert judge_axis(2, obs.axes[2]).verdict is Verdict.FAIL
+    obs = _listen_odrive(_odrive_rig_frames(state2=AxisState.MOTOR_CALIBRATION))
+    assert judge_axis(2, obs.axes[2]).verdict is Verdict.WARN
+
+
+def test_passive_odrive_silent_axis_and_no_estimates() -> None:
+    frames = [
+        m for m in _odrive_rig_frames() if od.split_id(m.arbitration_id)[0] != 2
+    ]  # node 2 silent
+    frames = [m for m in frames if m.arbitration_id != od.frame_id(1, 0x09)]  # no estimates
+    items = {i.name: i for i in judge_passive(_listen_odrive(frames), CODEC, ODRIVE)}
+    assert items["DRV2 Heartbeat"].verdict is Verdict.FAIL
+    assert "node ID 2" in items["DRV2 Heartbeat"].advice
+    assert items["DRV2 state"].verdict is Verdict.SKIP
+    assert items["DRV1 encoder estimates"].verdict is Verdict.SKIP  # informative only
+
+
+def test_passive_odrive_another_controller_commanding_our_axes_fails() -> None:
+    torque = _msg(od.frame_id(2, OdriveCmd.SET_INPUT_TORQUE), od.set_input_torque(0.01))
+    other = _msg(od.frame_id(5, OdriveCmd.SET_INPUT_TORQUE), od.set_input_torque(0.01))
+    obs = _listen_odrive([*_odrive_rig_frames(), torque, torque, other])
+    items = {i.name: i for i in judge_passive(obs, CODEC, ODRIVE)}
+    item = items["other controller"]
+    assert item.verdict is Verdict.FAIL and "2 ODrive commands" in item.value
+
+
+def test_passive_odrive_malformed_heartbeat_fails() -> None:
+    bad = _msg(od.frame_id(1, OdriveCmd.HEARTBEAT), b"\x00" * 4)
+    obs = _listen_odrive([*_odrive_rig_frames(), bad])
+    items = {i.name: i for i in judge_passive(obs, CODEC, ODRIVE)}
+    assert items["DRV1 Heartbeat"].verdict is Verdict.FAIL
+    assert items["E2E"].verdict is Verdict.PASS  # CAN Simple has no E2E to blame
+
+
+def test_axis_error_names_keeps_unnamed_bits() -> None:
+    assert axis_error_names(0) == "NONE"
+    assert axis_error_names(0x8 | 0x80) == "MISSING_ESTIMATE|0x80"
+
+
+def test_odrive_nodes_that_hold_a_dbc_message_are_refused() -> None:
+    check_profile(ODRIVE, CODEC)
+    with pytest.raises(CheckError, match=r"drive.odrive_node1 = 8 .*DRV1_CMD"):
+        check_profile(PAPER.with_drive(profile="odrive", odrive_node1=8), CODEC)
+
+
+def test_heartbeat_maps_to_the_supervisor_s_drive_state() -> None:
+    def beat(err: int, st: AxisState) -> od.Heartbeat:
+        return od.parse_heartbeat(od.heartbeat(err, st))
+
+    assert drive_state_of(beat(0, AxisState.IDLE)) is DriveState.IDLE
+    assert drive_state_of(beat(0, AxisState.CLOSED_LOOP_CONTROL)) is DriveState.ARMED
+    assert drive_state_of(beat(0x40, AxisState.CLOSED_LOOP_CONTROL)) is DriveState.FAULT
+    assert drive_state_of(beat(0, AxisState.STARTUP_SEQUENCE)) is DriveState.BOOT
+
+
+def _deliver(axes: dict[int, OdriveAxis], t: float, frames) -> None:
+    for f in frames:
+        node, cmd = od.split_id(f.arbitration_id)
+        axes[node].receive(t, cmd, f.data)
+
+
+def _beats(link: OdriveLink, axes: dict[int, OdriveAxis], t: float) -> None:
+    for axis in axes.values():
+        for f in axis.frames(t, 0.0, 0.0):
+            link.receive(f.arbitration_id, f.data)
+
+
+def test_odrive_link_arms_streams_and_disarms_an_emulated_axis() -> None:
+    link = OdriveLink((1, 2))
+    axes = {n: OdriveAxis(n) for n in (1, 2)}
+    _deliver(axes, 0.0, link.commands(None, None))  # INIT: IDLE asked, zero torques
+    _beats(link, axes, 0.0)
+    assert link.state == {1: DriveState.IDLE, 2: DriveState.IDLE}
+    t = 0.001
+    _deliver(axes, t, link.commands(0.04, None))  # drive 1 armed, its torque applies at once
+    assert axes[1].closed_loop and axes[1].output == pytest.approx(0.04)
+    assert not axes[2].closed_loop
+    again = link.commands(0.03, None)
+    assert [od.split_id(f.arbitration_id)[1] for f in again] == [OdriveCmd.SET_INPUT_TORQUE] * 2
+    for k in range(1, 80):  # every cycle feeds the 50 ms watchdog
+        _deliver(axes, t + k * 1e-3, link.commands(0.03, 0.01))
+    assert axes[1].closed_loop and axes[2].closed_loop
+    assert axes[1].axis_error == AxisError.NONE, "the torque stream fed the watchdog"
+    assert axes[2].output == pytest.approx(0.01)
+    _beats(link, axes, 0.1)
+    assert link.armed and link.with_heartbeat() == []  # both report what they were asked
+    _deliver(axes, 0.101, link.commands(None, None))
+    assert not axes[1].closed_loop and not axes[2].closed_loop
+    assert all(a.axis_error == AxisError.NONE for a in axes.values())  # IDLE latches nothing
+
+
+def test_odrive_link_asks_again_with_the_heartbeat_until_reported() -> None:
+    link = OdriveLink((1, 2))
+    link.commands(0.0, None)
+    link.receive(od.frame_id(1, OdriveCmd.HEARTBEAT), od.heartbeat(0, AxisState.IDLE))
+    cmds = [od.split_id(f.arbitration_id) for f in link.with_heartbeat()]
+    assert cmds == [(1, OdriveCmd.SET_CONTROLLER_MODE), (1, OdriveCmd.SET_AXIS_STATE)]
+    link.receive(
+        od.frame_id(1, OdriveCmd.HEARTBEAT), od.heartbeat(0, AxisState.CLOSED_LOOP_CONTROL)
+    )
+    assert link.with_heartbeat() == []
+
+
+def test_odrive_link_fault_text_and_estop() -> None:
+    link = OdriveLink((3, 4))
+    link.receive(od.frame_id(4, OdriveCmd.HEARTBEAT), od.heartbeat(0x2000000, AxisState.IDLE))
+    assert link.state[2] is DriveState.FAULT
+    assert link.fault_text(2) == "ODrive node 4 axis error ESTOP_REQUESTED"
+    ids = [f.arbitration_id for f in link.estop_frames()]
+    assert ids == [od.frame_id(3, OdriveCmd.ESTOP), od.frame_id(4, OdriveCmd.ESTOP)]
+
+
+def test_native_link_disable_and_torque() -> None:
+    link = NativeLink(CODEC)
+    rx = CODEC.receiver(None)
+    decoded = [rx.unpack(f.arbitration_id, f.data) for f in link.commands(0.02, None)]
+    assert decoded[0][0] == "DRV1_CMD" and decoded[0][1][1] == DriveMode.TORQUE
+    assert decoded[0][1][0] == pytest.approx(0.02, abs=1e-4)
+    assert decoded[1][0] == "DRV2_CMD" and decoded[1][1][1] == DriveMode.DISABLE
+
+
+@pytest.mark.parametrize("stuck", [True, False])
+def test_disarm_estops_an_axis_that_stays_in_closed_loop(stuck: bool) -> None:
+    """The shell's disarm over python-can's virtual bus: IDLE first, Estop only if stuck."""
+    channel = f"check-disarm-{stuck}-{time.monotonic_ns()}"
+    with (
+        can.Bus(interface="virtual", channel=channel) as ours,
+        can.Bus(interface="virtual", channel=channel) as rig,
+    ):
+        link = OdriveLink((1, 2))
+        session = BusSession(ours, CODEC, ODRIVE, link)
+        link.commands(0.0, 0.0)  # both were armed by the jog
+        state = AxisState.CLOSED_LOOP_CONTROL if stuck else AxisState.IDLE
+        for node in (1, 2):
+            link.receive(od.frame_id(node, OdriveCmd.HEARTBEAT), od.heartbeat(0, state))
+        t0 = time.monotonic()
+        session.disarm()
+        took = time.monotonic() - t0
+        heard = []
+        while (m := rig.recv(0)) is not None:
+            heard.append(m.arbitration_id)
+    idle = od.frame_id(1, OdriveCmd.SET_AXIS_STATE)
+    assert idle in heard, "or this test checks nothing"
+    estops = {od.frame_id(n, OdriveCmd.ESTOP) for n in (1, 2)}
+    if stuck:
+        assert estops <= set(heard) and CODEC.frame_id("ESTOP") in heard
+        assert took >= OdriveLink.disarm_window_s - 0.01  # waited for the next Heartbeats
+    else:
+        assert not estops & set(heard)
+        assert took < OdriveLink.disarm_window_s

@@ -16,6 +16,32 @@ What it is for
       (heartbeats, INIT then READY arming, RUNNING releases the emulator's
       brake), and measure the drive signs, the backlash gap and the preload.
 
+Drive profiles (``--profile``, default the scenario's ``[drive] profile``; docs/design.md §4.7)
+    ``dadhil``: the drives are DRV1 / DRV2 of the DBC (DRVn_CMD, DRVn_STATUS,
+    E2E). ``odrive``: two ODrive axes speaking CAN Simple 0.6 at
+    ``drive.odrive_node1`` / ``odrive_node2`` (:mod:`dadhil.protocol.odrive`);
+    the load encoder stays the DBC's ENC_POS node (E2E protected) in both, and
+    the CTRL_HEARTBEAT and ESTOP are the DBC's in both. For ``odrive`` the
+    passive part reports each axis's Heartbeat rate against the firmware
+    default (:data:`~dadhil.protocol.odrive.HEARTBEAT_CYCLE_S`), whether its
+    encoder estimates are heard (informative: the jog reads ENC_POS), its
+    state (IDLE is ready; CLOSED_LOOP_CONTROL with no controller of ours or a
+    latched axis error is a FAIL naming the :class:`~dadhil.protocol.odrive.AxisError`
+    flags and the operator's Clear_Errors), and any Set_Input_Torque,
+    Set_Axis_State or Set_Controller_Mode frame for our nodes as another
+    controller; the E2E item covers the DBC's frames only. The jog is the same
+    procedure: :class:`_Jog` speaks torques and reads a DriveState per drive,
+    and a :class:`DriveLink` per profile puts them on the bus as the supervisor
+    does (:class:`OdriveLink`: Set_Input_Torque to both nodes every cycle, which
+    feeds the axes' watchdog; a drive that gets a torque is armed with
+    Set_Controller_Mode TORQUE_CONTROL / PASSTHROUGH then Set_Axis_State
+    CLOSED_LOOP_CONTROL, a disabled one is asked IDLE, each asked again with the
+    heartbeat until its Heartbeat reports it; Heartbeat -> DriveState as in
+    :func:`drive_state_of`). The end of the jog asks IDLE of both until the
+    Heartbeats say so (at most 3 Heartbeat periods), then sends the DBC's ESTOP
+    and each axis's Estop if one is still in CLOSED_LOOP_CONTROL (that latches
+    ESTOP_REQUESTED: the operator clears it).
+
 Jog procedure (docs/design.md §2 for the plant, §4 for the protocol)
     The pendulum is unstable under gravity (inverted) and the drives are
     torque sources, so nothing stands still on its own once the brake lets go.
@@ -55,22 +81,39 @@ Jog procedure (docs/design.md §2 for the plant, §4 for the protocol)
        bias must hold; the smallest holding preload is what the rig needs at
        rest, not under the run's accelerations (the emulator holds at any b > 0).
 
-    The drives are DISABLEd at the end, also on Ctrl-C and on any error.
+    The drives are DISABLEd (ODrive: IDLE) at the end, also on Ctrl-C and on any
+    error. "DISABLE" above is IDLE for an ODrive axis, and a drive's FAULT an
+    axis error.
 
 Accuracy (the emulator, ``paper``, 0.05 N m, envelope 0.2 rad, 2-core VM)
-    Signs: travel of +40 mrad (drive 1) and -30 mrad (drive 2), against a
-    threshold of 1 % of the envelope. Gap: +25 % to +35 % high, spread +-5 %
-    (a gap twice the configured one reads +110 % to +125 %), hence
-    :data:`GAP_TOLERANCE` = 50 %. The jog takes about 6 s.
+    Signs: travel of +40 to +45 mrad (drive 1) and -24 to -31 mrad (drive 2),
+    against a threshold of 1 % of the envelope, with either profile. Gap (the
+    median of three steps; 5 native and 6 ODrive runs, load average 2-4): -12 %
+    to +28 % on a correct rig, +80 % to +98 % with twice the configured gap (3
+    runs), hence :data:`GAP_TOLERANCE` = 50 %. The jog takes about 6 s.
 
 Structure
     The judgements are pure functions (numbers in, :class:`Item` verdicts out,
-    ``tests/unit/test_check.py``); :class:`BusSession` and :func:`run_jog`
-    are the shell that owns the bus and the clock.
+    ``tests/unit/test_check.py``), and so are the passive :class:`Tally` and
+    the drive links (frames in, frames and states out); :class:`BusSession`,
+    :func:`listen` and :func:`run_jog` are the shell that owns the bus and the
+    clock.
 
-Limits: the native dadhil drive profile only (the packaged DBC or ``--dbc``);
-    one encoder, two drives; the gap estimate assumes torque-source drives
-    (current loop lag from the scenario) and an inelastic hit.
+Limits
+    The two drive profiles above (the packaged DBC or ``--dbc`` for the
+    encoder and the native drives; CAN Simple 0.6 for ODrives, standard IDs,
+    the node IDs of the scenario); one encoder, two drives; the gap estimate
+    assumes torque-source drives (their command delay and current-loop lag
+    from the scenario) and an inelastic hit. ODrive: the axes must be calibrated and IDLE at start
+    (the check runs no calibration or startup sequence, and never sends
+    Clear_Errors); their own encoder estimates are not used. Drive 2 is asked
+    IDLE and CLOSED_LOOP_CONTROL again around every gap step; a real axis
+    enters closed loop some milliseconds after the request, which the holds
+    before drive 2 pushes (0.15 s) and before each step (0.8 s) cover; the jog
+    waits for drive 1's Heartbeat to report it. Against the emulator, run it with
+    ``--release running``: with its odrive default (``armed``) the brake only
+    lets go once both axes are armed, and the sign of drive 1 (drive 2
+    disabled) reads no motion.
 """
 
 from __future__ import annotations
@@ -89,7 +132,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 import numpy as np
@@ -101,12 +144,14 @@ from dadhil.bus.shell import (
     EXIT_USAGE,
     OneLineParser,
     add_bus_arguments,
+    apply_rig_bus,
     bus_kwargs,
     number,
     open_bus,
 )
 from dadhil.config import Scenario, load_scenario
 from dadhil.errors import ConfigError, DadhilError
+from dadhil.protocol import odrive
 from dadhil.protocol.codec import (
     Codec,
     ControllerState,
@@ -118,6 +163,7 @@ from dadhil.protocol.codec import (
     fault_names,
 )
 from dadhil.protocol.encoder import TWO_PI, counts_to_rad
+from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
 
 log = logging.getLogger("dadhil.check")
 
@@ -125,10 +171,12 @@ DEFAULT_BITRATE = 1_000_000
 GAP_TOLERANCE = 0.50
 """Relative error of the measured backlash gap that still passes.
 
-Measured on the emulator (``paper``, 0.05 N m jog, 6 steps in 2 runs): the
-estimate reads +25 % to +35 % high (the rotor re-hits after its bounce, which
-the one-bounce model leaves out) with a spread of +-5 %. 50 % passes that and
-fails a gap twice the configured one (+100 % and more)."""
+Measured on the emulator (``paper``, 0.05 N m jog, the median of 3 steps per run,
+5 native and 6 ODrive runs on a loaded 2-core VM): -12 % to +28 % on a correct
+rig, +80 % to +98 % on one with twice the configured gap (3 runs). Timing the flight from the
+command without the rig's command delay and half a period read +25 % to +58 %
+(the flight's square is the gap); :class:`GapModel` now counts them. 50 % passes
+the first and fails the second."""
 RATE_WARN = 0.10  # a cyclic message 10 % off its DBC rate is a WARN, 50 % a FAIL
 RATE_FAIL = 0.50
 BUS_LOAD_WARN = 0.5
@@ -170,6 +218,19 @@ def overall(items: Sequence[Item]) -> Verdict:
 # --------------------------------------------------------------------------- passive core
 
 
+@dataclass
+class AxisObservation:
+    """What the passive listen heard of one ODrive axis (the ``odrive`` profile)."""
+
+    node_id: int
+    heartbeats: int = 0
+    malformed: int = 0  # Heartbeat / Get_Encoder_Estimates frames that do not parse
+    estimates: int = 0  # Get_Encoder_Estimates (informative: the load angle is ENC_POS)
+    state: int | None = None  # AxisState of the last Heartbeat (None: not heard)
+    error: int = 0  # OR of the Axis_Error bits seen
+    commands: int = 0  # Set_Input_Torque / Set_Axis_State / Set_Controller_Mode heard for it
+
+
 @dataclass(frozen=True)
 class Observation:
     """What the passive listen saw, as plain numbers (the input of :func:`judge_passive`)."""
@@ -183,6 +244,126 @@ class Observation:
     heartbeat_states: list[int]  # CTRL_HEARTBEAT states heard from another controller
     busy_s: float  # bus time of every frame heard
     bitrate: int
+    profile: str = "dadhil"
+    axes: dict[int, AxisObservation] = field(default_factory=dict)  # odrive: drive -> its axis
+
+
+class Tally:
+    """The passive listen's counting, frame by frame: frames in, an :class:`Observation` out.
+
+    Pure (no clock, no bus): :func:`listen` feeds it what the bus delivers. DBC
+    frames go through the codec's E2E receiver; with the ``odrive`` profile the
+    frames of the two axes' node IDs are parsed with :mod:`dadhil.protocol.odrive`
+    (CAN Simple has no E2E), every other ID only counts for the bus load.
+    """
+
+    def __init__(self, codec: Codec, scenario: Scenario, bitrate: int) -> None:
+        self.bitrate = bitrate
+        self.profile = scenario.drive.profile
+        self.rx = codec.receiver(None)
+        self.names = {codec.frame_id(n): n for n in codec.messages}
+        self.counts: dict[str, int] = {}
+        self.state: dict[int, int | None] = {1: None, 2: None}
+        self.faults = {1: 0, 2: 0}
+        self.enc: list[int] = []
+        self.hbs: list[int] = []
+        self.busy = 0.0
+        self.axes: dict[int, AxisObservation] = {}
+        self._axis_of: dict[int, int] = {}  # ODrive node ID -> drive
+        if self.profile == "odrive":
+            for k, node in enumerate(odrive_nodes(scenario), start=1):
+                self.axes[k] = AxisObservation(node)
+                self._axis_of[node] = k
+
+    def add(self, msg: can.Message) -> None:
+        bits = frame_bits(
+            len(msg.data),
+            extended=msg.is_extended_id,
+            fd=msg.is_fd,
+            bitrate_switch=msg.bitrate_switch,
+            remote=msg.is_remote_frame,
+            error=msg.is_error_frame,
+        )
+        self.busy += bits.duration(self.bitrate)
+        if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
+            return
+        fid = msg.arbitration_id
+        k = self._axis_of.get(fid >> odrive.CMD_BITS)
+        if k is not None:
+            self._axis(self.axes[k], fid & ((1 << odrive.CMD_BITS) - 1), bytes(msg.data), fid)
+            return
+        if fid not in self.names:
+            return
+        try:
+            name, values = self.rx.unpack(fid, msg.data)
+        except FrameError:
+            return
+        self.counts[name] = self.counts.get(name, 0) + 1
+        if name == "ENC_POS":
+            self.enc.append(values[0])
+        elif name in ("DRV1_STATUS", "DRV2_STATUS"):
+            k = 1 if name == "DRV1_STATUS" else 2
+            self.state[k] = values[0]
+            self.faults[k] |= values[1] & ~8  # CLAMP is a flag, not a fault
+        elif name == "CTRL_HEARTBEAT":
+            self.hbs.append(values[0])
+
+    @staticmethod
+    def _axis(axis: AxisObservation, cmd: int, data: bytes, fid: int) -> None:
+        try:
+            if cmd == OdriveCmd.HEARTBEAT:
+                beat = odrive.parse_heartbeat(data, fid)
+                axis.heartbeats += 1
+                axis.state = int(beat.axis_state)
+                axis.error |= int(beat.axis_error)
+            elif cmd == OdriveCmd.GET_ENCODER_ESTIMATES:
+                odrive.parse_encoder_estimates(data, fid)
+                axis.estimates += 1
+            elif cmd in _ODRIVE_COMMANDS:
+                axis.commands += 1  # only a controller sends these, and we send nothing
+        except FrameError:
+            axis.malformed += 1
+
+    def observation(self, window_s: float) -> Observation:
+        return Observation(
+            window_s=window_s,
+            counts=dict(self.counts),
+            rejected={k: v for k, v in self.rx.stats.by_reason().items() if k != "unknown_id"},
+            drive_state=dict(self.state),
+            drive_fault=dict(self.faults),
+            encoder_counts=list(self.enc),
+            heartbeat_states=list(self.hbs),
+            busy_s=self.busy,
+            bitrate=self.bitrate,
+            profile=self.profile,
+            axes={k: dataclasses.replace(a) for k, a in self.axes.items()},
+        )
+
+
+_ODRIVE_COMMANDS = (
+    OdriveCmd.SET_INPUT_TORQUE,
+    OdriveCmd.SET_AXIS_STATE,
+    OdriveCmd.SET_CONTROLLER_MODE,
+)
+
+
+def odrive_nodes(scenario: Scenario) -> tuple[int, int]:
+    """CAN Simple node IDs of drive 1 and drive 2 (``[drive] odrive_node1/2``)."""
+    return scenario.drive.odrive_node1, scenario.drive.odrive_node2
+
+
+def check_profile(scenario: Scenario, codec: Codec) -> None:
+    """Refuse (:class:`CheckError`) ODrive node IDs whose 32 frame IDs hold a DBC message."""
+    if scenario.drive.profile != "odrive":
+        return
+    for k, node in enumerate(odrive_nodes(scenario), start=1):
+        lo, hi = odrive.frame_id(node, 0), odrive.frame_id(node, 0x1F)
+        clash = [n for n in codec.messages if lo <= codec.frame_id(n) <= hi]
+        if clash:
+            raise CheckError(
+                f"drive.odrive_node{k} = {node} of {scenario.source}: its IDs "
+                f"0x{lo:03X}..0x{hi:03X} hold {', '.join(clash)} of the DBC"
+            )
 
 
 _SENDER = {
@@ -192,11 +373,28 @@ _SENDER = {
 }
 
 
-def judge_rate(name: str, count: int, window_s: float, cycle_s: float, bitrate: int) -> Item:
-    """A cyclic message: heard at all, and at its DBC rate (10 % WARN, 50 % FAIL)."""
-    node, question = _SENDER[name]
+def judge_rate(
+    name: str,
+    count: int,
+    window_s: float,
+    cycle_s: float,
+    bitrate: int,
+    *,
+    sender: tuple[str, str] | None = None,
+    reference: str = "DBC",
+    setting: str = "its cycle time setting",
+) -> Item:
+    """A cyclic message: heard at all, and at its rate (10 % off WARN, 50 % FAIL, after
+    one frame's slack for the window's edges).
+
+    ``cycle_s`` is the DBC's cycle time (``reference`` "DBC") or another
+    documented one; ``sender``: (node, what to ask when it is silent), by
+    default that of the DBC message ``name``; ``setting``: where the sender's
+    rate is set.
+    """
+    node, question = _SENDER[name] if sender is None else sender
     expected = window_s / cycle_s
-    figures = {"count": count, "rate_hz": count / window_s, "dbc_rate_hz": 1.0 / cycle_s}
+    figures = {"count": count, "rate_hz": count / window_s, "expected_rate_hz": 1.0 / cycle_s}
     if count == 0:
         return Item(
             name,
@@ -206,15 +404,16 @@ def judge_rate(name: str, count: int, window_s: float, cycle_s: float, bitrate: 
             figures,
         )
     ratio = count / expected
-    value = f"{count / window_s:.1f} Hz (DBC {1.0 / cycle_s:g} Hz)"
-    off = abs(ratio - 1.0)
+    value = f"{count / window_s:.1f} Hz ({reference} {1.0 / cycle_s:g} Hz)"
+    # A window holds one frame more or fewer than its length says, whatever the rate.
+    off = max(abs(count - expected) - 1.0, 0.0) / expected
     if off > RATE_FAIL:
         return Item(
             name,
             Verdict.FAIL,
             value,
-            f"{node} sends {name} at {ratio:.0%} of its DBC rate: check its cycle time "
-            "setting and the bus load",
+            f"{node} sends {name} at {ratio:.0%} of its {reference} rate: check {setting} "
+            "and the bus load",
             figures,
         )
     if off > RATE_WARN:
@@ -222,23 +421,34 @@ def judge_rate(name: str, count: int, window_s: float, cycle_s: float, bitrate: 
             name,
             Verdict.WARN,
             value,
-            f"{node} rate is {ratio:.0%} of the DBC's: frames lost or a slow host",
+            f"{node} rate is {ratio:.0%} of the {reference}'s: frames lost or a slow host",
             figures,
         )
     return Item(name, Verdict.PASS, value, "", figures)
 
 
-def judge_other_controller(states: Sequence[int]) -> Item:
-    """Any CTRL_HEARTBEAT heard while we send nothing is a second controller: FAIL."""
-    if not states:
+def judge_other_controller(states: Sequence[int], axis_commands: int = 0) -> Item:
+    """A second controller on the bus while we send nothing: FAIL.
+
+    ``states``: the CTRL_HEARTBEAT states heard; ``axis_commands``: the
+    ``odrive`` profile's Set_Input_Torque / Set_Axis_State / Set_Controller_Mode
+    frames heard for our two nodes.
+    """
+    if not states and not axis_commands:
         return Item("other controller", Verdict.PASS, "none", "")
-    names = sorted({_enum_name(ControllerState, s) for s in states})
+    parts = []
+    if states:
+        names = sorted({_enum_name(ControllerState, s) for s in states})
+        parts.append(f"{len(states)} CTRL_HEARTBEAT ({', '.join(names)})")
+    if axis_commands:
+        parts.append(f"{axis_commands} ODrive commands to our nodes")
     return Item(
         "other controller",
         Verdict.FAIL,
-        f"{len(states)} CTRL_HEARTBEAT ({', '.join(names)})",
-        "another controller is on the bus: stop it (dadhil run / hil) before checking or running",
-        {"heartbeats": len(states)},
+        ", ".join(parts),
+        "another controller is on the bus: stop it (dadhil run / hil, odrivetool, a script) "
+        "before checking or running",
+        {"heartbeats": len(states), "axis_commands": axis_commands},
     )
 
 
@@ -297,6 +507,114 @@ def judge_drive(drive: int, state: int | None, faults: int) -> Item:
     return Item(name, Verdict.PASS, value, "", figures)
 
 
+def clear_errors_line(node_id: int, channel: str = "can0") -> str:
+    """How an operator clears an axis' latched errors: odrivetool, or one ``cansend`` frame."""
+    fid = odrive.frame_id(node_id, OdriveCmd.CLEAR_ERRORS)
+    return (
+        f"odrivetool: odrv0.clear_errors(), or `cansend {channel} "
+        f"{fid:03X}#{odrive.clear_errors().hex().upper()}` (Clear_Errors)"
+    )
+
+
+def judge_axis(drive: int, axis: AxisObservation, channel: str = "can0") -> Item:
+    """An ODrive axis' Heartbeat: IDLE is ready, an axis error or closed loop a FAIL.
+
+    A state other than IDLE and CLOSED_LOOP_CONTROL (startup, a calibration)
+    is a WARN. The advice for an error names the flags (:class:`AxisError`)
+    and the operator's reset (Clear_Errors, :func:`clear_errors_line`):
+    dadhil never clears an error itself.
+    """
+    name = f"DRV{drive} state"
+    if axis.state is None:
+        return Item(name, Verdict.SKIP, "not heard", "")
+    st = _enum_name(AxisState, axis.state)
+    flags = axis_error_names(axis.error)
+    value = f"{st}, axis error {flags} (ODrive node {axis.node_id})"
+    figures = {"state": st, "axis_error": axis.error, "node_id": axis.node_id}
+    if axis.error:
+        return Item(
+            name,
+            Verdict.FAIL,
+            value,
+            f"drive {drive} (ODrive node {axis.node_id}) has latched {flags}: fix the cause, "
+            f"then clear it ({clear_errors_line(axis.node_id, channel)}); it stays IDLE",
+            figures,
+        )
+    if axis.state == AxisState.CLOSED_LOOP_CONTROL:
+        return Item(
+            name,
+            Verdict.FAIL,
+            value,
+            f"drive {drive} is in CLOSED_LOOP_CONTROL with no controller of ours: something "
+            "else commands it (or its startup sequence enters closed loop: turn that off)",
+            figures,
+        )
+    if axis.state != AxisState.IDLE:
+        return Item(
+            name,
+            Verdict.WARN,
+            value,
+            f"drive {drive} is in {st}, not IDLE: let it finish (startup, calibration), "
+            "then check again",
+            figures,
+        )
+    return Item(name, Verdict.PASS, value, "", figures)
+
+
+def axis_error_names(error: int) -> str:
+    """``Axis_Error`` bits by name (``NONE`` for 0; unnamed bits in hex)."""
+    if not error:
+        return "NONE"
+    known = AxisError(error)
+    names = [flag.name for flag in AxisError if flag and flag in known and flag.name]
+    rest = error & ~sum(int(f) for f in AxisError)
+    if rest:
+        names.append(f"0x{rest:x}")
+    return "|".join(names)
+
+
+def judge_axis_link(drive: int, axis: AxisObservation, window_s: float, bitrate: int) -> Item:
+    """An axis' Heartbeat rate against the firmware default (and its malformed frames)."""
+    node = axis.node_id
+    name = f"DRV{drive} Heartbeat"
+    if axis.malformed:
+        return Item(
+            name,
+            Verdict.FAIL,
+            f"{axis.malformed} malformed frames from node {node}",
+            f"ODrive node {node} sends frames that are not CAN Simple 0.6 (firmware 0.6.x?), "
+            "or another device uses its IDs",
+            {"malformed": axis.malformed},
+        )
+    return judge_rate(
+        name,
+        axis.heartbeats,
+        window_s,
+        odrive.HEARTBEAT_CYCLE_S,
+        bitrate,
+        sender=(
+            f"ODrive node {node}",
+            f"is drive {drive}'s ODrive powered, on this bus, at node ID {node} "
+            f"(drive.odrive_node{drive}) and",
+        ),
+        reference="ODrive default",
+        setting="axis.config.can.heartbeat_msg_rate_ms",
+    )
+
+
+def judge_estimates(drive: int, axis: AxisObservation, window_s: float) -> Item:
+    """Get_Encoder_Estimates: informative only (the load angle is the ENC_POS node's)."""
+    name = f"DRV{drive} encoder estimates"
+    rate = axis.estimates / window_s
+    figures = {"count": axis.estimates, "rate_hz": rate}
+    if not axis.estimates:
+        return Item(
+            name, Verdict.SKIP, "not heard (informative: the jog reads ENC_POS)", "", figures
+        )
+    default = 1.0 / odrive.ENCODER_ESTIMATES_CYCLE_S
+    return Item(name, Verdict.PASS, f"{rate:.1f} Hz (ODrive default {default:g} Hz)", "", figures)
+
+
 def encoder_stats(counts: Sequence[int], counts_per_rev: int) -> tuple[float, float]:
     """Mean angle (rad, the middle of the mean count) and std (counts) of the readings."""
     if not counts:
@@ -342,17 +660,35 @@ def judge_busload(load: float) -> Item:
     return Item("bus load", Verdict.PASS, value, "", figures)
 
 
-def judge_passive(obs: Observation, codec: Codec, scenario: Scenario) -> list[Item]:
-    """Every passive item from one :class:`Observation`."""
-    items = []
-    for name in ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS"):
-        cycle = codec.cycle_time_s(name)
-        assert cycle is not None  # cyclic by the DBC contract
-        items.append(judge_rate(name, obs.counts.get(name, 0), obs.window_s, cycle, obs.bitrate))
-    items.append(judge_other_controller(obs.heartbeat_states))
-    items.append(judge_e2e(obs.rejected))
+def judge_passive(
+    obs: Observation, codec: Codec, scenario: Scenario, channel: str = "can0"
+) -> list[Item]:
+    """Every passive item from one :class:`Observation`, in its drive profile's terms.
+
+    ``channel``: the SocketCAN interface the ``cansend`` advice names.
+    """
+    cycle = codec.cycle_time_s("ENC_POS")
+    assert cycle is not None  # cyclic by the DBC contract
+    items = [judge_rate("ENC_POS", obs.counts.get("ENC_POS", 0), obs.window_s, cycle, obs.bitrate)]
+    if obs.profile == "odrive":
+        for k, axis in sorted(obs.axes.items()):
+            items.append(judge_axis_link(k, axis, obs.window_s, obs.bitrate))
+            items.append(judge_estimates(k, axis, obs.window_s))
+    else:
+        for name in ("DRV1_STATUS", "DRV2_STATUS"):
+            cycle = codec.cycle_time_s(name)
+            assert cycle is not None
+            count = obs.counts.get(name, 0)
+            items.append(judge_rate(name, count, obs.window_s, cycle, obs.bitrate))
+    commands = sum(a.commands for a in obs.axes.values())
+    items.append(judge_other_controller(obs.heartbeat_states, commands))
+    items.append(judge_e2e(obs.rejected))  # the DBC's frames (ENC_POS in both profiles)
     for drive in (1, 2):
-        items.append(judge_drive(drive, obs.drive_state.get(drive), obs.drive_fault.get(drive, 0)))
+        if obs.profile == "odrive":
+            items.append(judge_axis(drive, obs.axes[drive], channel))
+        else:
+            state, faults = obs.drive_state.get(drive), obs.drive_fault.get(drive, 0)
+            items.append(judge_drive(drive, state, faults))
     items.append(
         judge_encoder(
             obs.encoder_counts, scenario.encoder.counts_per_rev, scenario.encoder.noise_rad
@@ -440,7 +776,7 @@ class GapModel:
 
     rotor_accel: float  # N tau / J_m': the free rotor's acceleration relative to the load
     pair_accel: float  # N tau / (J + J_m'): the load's extra acceleration once in contact
-    lag_s: float  # current-loop lag (the torque reaches tau about this late)
+    lag_s: float  # command delay, half a period and the current-loop lag: tau this late
     restitution: float = 0.0  # of the hit: the load gets (1 + e) times the inelastic momentum
 
     @classmethod
@@ -453,7 +789,12 @@ class GapModel:
         # zeta = c_s / (2 sqrt(k_s J_m')), e = exp(-pi zeta / sqrt(1 - zeta^2)).
         zeta = p.mesh_damping_nms_rad / (2 * math.sqrt(p.mesh_stiffness_nm_rad * jm))
         e = math.exp(-math.pi * zeta / math.sqrt(1 - zeta * zeta)) if zeta < 1 else 0.0
-        return cls(n * torque_nm / jm, n * torque_nm / (j + jm), scenario.drive.current_lag_s, e)
+        # The step reaches the rotor after the command delay (the rig's, from the
+        # scenario), half a period on average (commands act at period boundaries),
+        # and the current loop's lag: a flight timed from the send without them
+        # reads long, and the gap (t_f squared) longer still.
+        lag = scenario.drive.current_lag_s + scenario.loop.command_delay_s + 0.5 * scenario.period_s
+        return cls(n * torque_nm / jm, n * torque_nm / (j + jm), lag, e)
 
 
 def excess_model(model: GapModel, flight_s: float, t: float) -> float:
@@ -572,65 +913,261 @@ class _Reading:
     omega: float
 
 
+class Tx(NamedTuple):
+    """A frame to send: standard 11-bit ID and payload."""
+
+    arbitration_id: int
+    data: bytes
+
+
+class DriveLink:
+    """The two drives in one profile's frames, as the jog sees them (docs/design.md §4.7).
+
+    The jog speaks torques (``None``: disabled) and reads one
+    :class:`~dadhil.protocol.codec.DriveState` per drive; a link turns the one
+    into frames and the drives' reports into the other, as
+    ``dadhil.node.supervisor`` does for each profile. Pure: frames out are
+    returned, frames in are handed over; :class:`BusSession` moves them.
+    """
+
+    profile = ""
+    disarm_window_s = 0.05
+    """How long a disarm waits for every drive to stop reporting ARMED before the ESTOP."""
+
+    def __init__(self) -> None:
+        self.state: dict[int, DriveState | None] = {1: None, 2: None}
+
+    @property
+    def armed(self) -> bool:
+        return DriveState.ARMED in self.state.values()
+
+    def commands(self, tau1: float | None, tau2: float | None) -> list[Tx]:
+        """One cycle's commands to drive 1 and drive 2 (``None``: disabled)."""
+        raise NotImplementedError
+
+    def with_heartbeat(self) -> list[Tx]:
+        """Frames that go out with each controller heartbeat."""
+        return []
+
+    def receive(self, arbitration_id: int, data: bytes) -> None:
+        """A frame that is not ENC_POS: a drive's report updates :attr:`state`."""
+        raise NotImplementedError
+
+    def estop_frames(self) -> list[Tx]:
+        """The profile's own stop, sent with the DBC's ESTOP."""
+        return []
+
+    def fault_text(self, drive: int) -> str:
+        """What a drive in FAULT reports, for the jog's stop line."""
+        raise NotImplementedError
+
+
+class NativeLink(DriveLink):
+    """``dadhil``: DRVn_CMD (torque, TORQUE / DISABLE; E2E) and DRVn_STATUS."""
+
+    profile = "dadhil"
+    disarm_window_s = 0.05  # DRVn_STATUS comes every 10 ms
+
+    def __init__(self, codec: Codec) -> None:
+        super().__init__()
+        self.rx = codec.receiver(None)
+        self._status = {codec.frame_id(f"DRV{k}_STATUS"): k for k in (1, 2)}
+        self._cmd = {k: codec.encoder(f"DRV{k}_CMD", saturate=True) for k in (1, 2)}
+        self.fault: dict[int, int] = {1: 0, 2: 0}
+        self.torque_meas: dict[int, float] = {1: 0.0, 2: 0.0}
+
+    def commands(self, tau1: float | None, tau2: float | None) -> list[Tx]:
+        out = []
+        for k, tau in ((1, tau1), (2, tau2)):
+            enc = self._cmd[k]
+            if tau is None:
+                out.append(Tx(enc.frame_id, enc.pack(0.0, int(DriveMode.DISABLE))))
+            else:
+                out.append(Tx(enc.frame_id, enc.pack(tau, int(DriveMode.TORQUE))))
+        return out
+
+    def receive(self, arbitration_id: int, data: bytes) -> None:
+        k = self._status.get(arbitration_id)
+        if k is None:
+            return
+        try:
+            _, values = self.rx.unpack(arbitration_id, data)
+        except FrameError:
+            return
+        self.state[k] = DriveState(values[0])
+        self.fault[k] = values[1]
+        self.torque_meas[k] = values[2]
+
+    def fault_text(self, drive: int) -> str:
+        return fault_names(self.fault[drive])
+
+
+def drive_state_of(beat: odrive.Heartbeat) -> DriveState:
+    """An ODrive Heartbeat as a DriveState, as the supervisor maps it (docs/design.md §4.7).
+
+    An axis error is FAULT, CLOSED_LOOP_CONTROL ARMED, IDLE IDLE, anything else
+    (startup, a calibration) BOOT.
+    """
+    if beat.axis_error:
+        return DriveState.FAULT
+    if beat.axis_state is AxisState.CLOSED_LOOP_CONTROL:
+        return DriveState.ARMED
+    if beat.axis_state is AxisState.IDLE:
+        return DriveState.IDLE
+    return DriveState.BOOT
+
+
+class OdriveLink(DriveLink):
+    """``odrive``: two ODrive axes in CAN Simple 0.6, as the supervisor drives them.
+
+    Set_Input_Torque to both nodes every cycle (zero for a disabled axis; it
+    feeds the axis watchdog); a torque after ``None`` arms the axis with
+    Set_Controller_Mode (TORQUE_CONTROL, PASSTHROUGH) then Set_Axis_State
+    (CLOSED_LOOP_CONTROL), ``None`` after a torque asks IDLE; each heartbeat
+    asks again an axis that does not report what it was asked. The stop is the
+    axes' Estop (which latches ESTOP_REQUESTED: an operator clears it).
+    """
+
+    profile = "odrive"
+    disarm_window_s = 3 * odrive.HEARTBEAT_CYCLE_S  # IDLE shows in the next Heartbeat
+
+    def __init__(self, nodes: tuple[int, int]) -> None:
+        super().__init__()
+        self.nodes = {1: nodes[0], 2: nodes[1]}
+        self._beat = {odrive.frame_id(n, OdriveCmd.HEARTBEAT): k for k, n in self.nodes.items()}
+        self._torque_id = {
+            k: odrive.frame_id(n, OdriveCmd.SET_INPUT_TORQUE) for k, n in self.nodes.items()
+        }
+        self.requested: dict[int, bool | None] = {1: None, 2: None}  # closed loop asked
+        self.axis_error: dict[int, int] = {1: 0, 2: 0}
+        self.axis_state: dict[int, AxisState | None] = {1: None, 2: None}
+        self.malformed = 0
+
+    def _request(self, drive: int, closed_loop: bool) -> list[Tx]:
+        node = self.nodes[drive]
+        out = []
+        if closed_loop:
+            mode = odrive.set_controller_mode(
+                odrive.ControlMode.TORQUE_CONTROL, odrive.InputMode.PASSTHROUGH
+            )
+            out.append(Tx(odrive.frame_id(node, OdriveCmd.SET_CONTROLLER_MODE), mode))
+        state = AxisState.CLOSED_LOOP_CONTROL if closed_loop else AxisState.IDLE
+        out.append(
+            Tx(odrive.frame_id(node, OdriveCmd.SET_AXIS_STATE), odrive.set_axis_state(state))
+        )
+        self.requested[drive] = closed_loop
+        return out
+
+    def commands(self, tau1: float | None, tau2: float | None) -> list[Tx]:
+        out: list[Tx] = []
+        torques = ((1, tau1), (2, tau2))
+        for k, tau in torques:
+            if self.requested[k] != (tau is not None):
+                out += self._request(k, tau is not None)  # before the torque: it applies at once
+        for k, tau in torques:
+            out.append(Tx(self._torque_id[k], odrive.set_input_torque(0.0 if tau is None else tau)))
+        return out
+
+    def with_heartbeat(self) -> list[Tx]:
+        out: list[Tx] = []
+        for k, want in self.requested.items():
+            if want is not None and want != (self.state[k] is DriveState.ARMED):
+                out += self._request(k, want)
+        return out
+
+    def receive(self, arbitration_id: int, data: bytes) -> None:
+        k = self._beat.get(arbitration_id)
+        if k is None:
+            return
+        try:
+            beat = odrive.parse_heartbeat(data, arbitration_id)
+        except FrameError:
+            self.malformed += 1
+            return
+        self.axis_error[k] = int(beat.axis_error)
+        self.axis_state[k] = beat.axis_state
+        self.state[k] = drive_state_of(beat)
+
+    def estop_frames(self) -> list[Tx]:
+        return [
+            Tx(odrive.frame_id(n, OdriveCmd.ESTOP), odrive.estop()) for n in self.nodes.values()
+        ]
+
+    def fault_text(self, drive: int) -> str:
+        return (
+            f"ODrive node {self.nodes[drive]} axis error {axis_error_names(self.axis_error[drive])}"
+        )
+
+
+def drive_link(scenario: Scenario, codec: Codec) -> DriveLink:
+    """The link of the scenario's ``[drive] profile``."""
+    if scenario.drive.profile == "odrive":
+        return OdriveLink(odrive_nodes(scenario))
+    return NativeLink(codec)
+
+
+MIN_DISARM_S = 0.05  # a disarm sends its commands at least this long
+
+
 class BusSession:
     """The bus, the clock and the frames: everything the jog needs, nothing it decides.
 
-    :meth:`cycle` waits for the next ENC_POS, then sends the commands given
-    (``None`` torque: DISABLE) and a heartbeat every 100 ms.
+    :meth:`cycle` sends the commands given (``None`` torque: disabled) through
+    the profile's :class:`DriveLink`, and a heartbeat every 100 ms;
+    :meth:`next_reading` waits for the next ENC_POS (the DBC's encoder in both
+    profiles) and hands every other frame to the link.
     """
 
-    def __init__(self, bus: can.BusABC, codec: Codec, scenario: Scenario) -> None:
+    def __init__(
+        self, bus: can.BusABC, codec: Codec, scenario: Scenario, link: DriveLink | None = None
+    ) -> None:
         self.bus = bus
         self.codec = codec
         self.scenario = scenario
+        self.link = NativeLink(codec) if link is None else link
         self.rx = codec.receiver(None)
         self.cpr = scenario.encoder.counts_per_rev
-        self.ids = {name: codec.frame_id(name) for name in codec.messages}
-        self.tx = {
-            name: codec.encoder(name, saturate=name != "ESTOP")
-            for name in ("DRV1_CMD", "DRV2_CMD", "CTRL_HEARTBEAT", "ESTOP")
-        }
-        self.state: dict[int, int | None] = {1: None, 2: None}
-        self.fault: dict[int, int] = {1: 0, 2: 0}
-        self.torque_meas: dict[int, float] = {1: 0.0, 2: 0.0}
+        self.enc_id = codec.frame_id("ENC_POS")
+        self._hb = codec.encoder("CTRL_HEARTBEAT")
+        self._estop = codec.encoder("ESTOP")
         self.hb_state = ControllerState.INIT
         self._last_hb = -math.inf
         self.stop_reason: str | None = None
         self.last: _Reading | None = None
 
-    def send(self, name: str, *values: Any) -> float:
+    @property
+    def state(self) -> dict[int, DriveState | None]:
+        return self.link.state
+
+    def send(self, frames: Sequence[Tx]) -> float:
+        """Send ``frames`` in order; return the wall time just before the first went out."""
         t = time.time()
-        msg = can.Message(
-            arbitration_id=self.ids[name],
-            data=self.tx[name].pack(*values),
-            is_extended_id=False,
-        )
-        self.bus.send(msg, timeout=0.01)
+        for f in frames:
+            msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+            self.bus.send(msg, timeout=0.01)
         return t
 
     def heartbeat(self, state: ControllerState) -> None:
+        """CTRL_HEARTBEAT (the emulator's brake lets go on RUNNING) and the link's frames."""
         self.hb_state = state
-        self.send("CTRL_HEARTBEAT", int(state))
+        beat = Tx(self._hb.frame_id, self._hb.pack(int(state)))
+        self.send([beat, *self.link.with_heartbeat()])
         self._last_hb = time.monotonic()
 
     def _frame(self, msg: can.Message) -> _Reading | None:
+        if msg.arbitration_id != self.enc_id:
+            self.link.receive(msg.arbitration_id, bytes(msg.data))
+            return None
         try:
-            name, values = self.rx.unpack(msg.arbitration_id, msg.data)
+            _, values = self.rx.unpack(msg.arbitration_id, msg.data)
         except FrameError:
             return None
-        if name == "ENC_POS":
-            return _Reading(msg.timestamp, counts_to_rad(values[0], self.cpr), values[1])
-        if name in ("DRV1_STATUS", "DRV2_STATUS"):
-            k = 1 if name == "DRV1_STATUS" else 2
-            self.state[k] = values[0]
-            self.fault[k] = values[1]
-            self.torque_meas[k] = values[2]
-        return None
+        return _Reading(msg.timestamp, counts_to_rad(values[0], self.cpr), values[1])
 
-    def next_reading(self, timeout_s: float = 0.5) -> _Reading:
+    def next_reading(self, timeout_s: float = 0.5, *, stoppable: bool = True) -> _Reading:
         deadline = time.monotonic() + timeout_s
         while True:
-            if self.stop_reason is not None:
+            if stoppable and self.stop_reason is not None:
                 raise JogStop(self.stop_reason)
             left = deadline - time.monotonic()
             if left <= 0:
@@ -643,27 +1180,36 @@ class BusSession:
                 self.last = reading
                 return reading
 
-    def cycle(self, tau1: float | None, tau2: float | None) -> None:
-        """Commands now (None: DISABLE), and the heartbeat when 100 ms are up."""
-        for name, tau in (("DRV1_CMD", tau1), ("DRV2_CMD", tau2)):
-            if tau is None:
-                self.send(name, 0.0, int(DriveMode.DISABLE))
-            else:
-                self.send(name, tau, int(DriveMode.TORQUE))
+    def cycle(self, tau1: float | None, tau2: float | None) -> float:
+        """Commands now (None: disabled), and the heartbeat when 100 ms are up.
+
+        Returns the wall time the commands went out (the bus time of ENC_POS).
+        """
+        t = self.send(self.link.commands(tau1, tau2))
         if time.monotonic() - self._last_hb >= 0.1:
             self.heartbeat(self.hb_state)
+        return t
 
     def disarm(self) -> None:
-        """DISABLE both for 50 ms, then ESTOP if a drive still says ARMED."""
-        end = time.monotonic() + 0.05
+        """Disable both until no drive reports ARMED (at least 50 ms, at most the
+        link's window), then ESTOP (and the profile's own stop) if one still does."""
+        start = time.monotonic()
         self.hb_state = ControllerState.STOPPING
-        while time.monotonic() < end:
+        while True:
+            elapsed = time.monotonic() - start
+            if elapsed >= self.link.disarm_window_s:
+                break
+            if elapsed >= MIN_DISARM_S and not self.link.armed:
+                break
             self.cycle(None, None)
             with _suppress_stop():
-                self.next_reading(0.02)
-        if DriveState.ARMED in (self.state[1], self.state[2]):
-            log.warning("a drive still reports ARMED after DISABLE: ESTOP")
-            self.send("ESTOP", int(Node.CTRL), int(EstopReason.FAULT))
+                self.next_reading(0.02, stoppable=False)
+        if self.link.armed:
+            log.warning("a drive still reports ARMED after the disarm: ESTOP")
+            estop = Tx(
+                self._estop.frame_id, self._estop.pack(int(Node.CTRL), int(EstopReason.FAULT))
+            )
+            self.send([estop, *self.link.estop_frames()])
 
 
 class _suppress_stop:
@@ -677,57 +1223,15 @@ class _suppress_stop:
 def listen(
     bus: can.BusABC, codec: Codec, scenario: Scenario, seconds: float, bitrate: int
 ) -> Observation:
-    """The passive part: read every frame for ``seconds``; send nothing."""
-    rx = codec.receiver(None)
-    names = {codec.frame_id(n): n for n in codec.messages}
-    counts: dict[str, int] = {}
-    state: dict[int, int | None] = {1: None, 2: None}
-    faults = {1: 0, 2: 0}
-    enc: list[int] = []
-    hbs: list[int] = []
-    busy = 0.0
+    """The passive part: read every frame for ``seconds`` into a :class:`Tally`; send nothing."""
+    tally = Tally(codec, scenario, bitrate)
     start = time.monotonic()
     end = start + seconds
     while (left := end - time.monotonic()) > 0:
         msg = bus.recv(min(left, 0.1))
-        if msg is None:
-            continue
-        bits = frame_bits(
-            len(msg.data),
-            extended=msg.is_extended_id,
-            fd=msg.is_fd,
-            bitrate_switch=msg.bitrate_switch,
-            remote=msg.is_remote_frame,
-            error=msg.is_error_frame,
-        )
-        busy += bits.duration(bitrate)
-        if msg.is_error_frame or msg.is_extended_id or msg.arbitration_id not in names:
-            continue
-        try:
-            name, values = rx.unpack(msg.arbitration_id, msg.data)
-        except FrameError:
-            continue
-        counts[name] = counts.get(name, 0) + 1
-        if name == "ENC_POS":
-            enc.append(values[0])
-        elif name in ("DRV1_STATUS", "DRV2_STATUS"):
-            k = 1 if name == "DRV1_STATUS" else 2
-            state[k] = values[0]
-            faults[k] |= values[1] & ~8  # CLAMP is a flag, not a fault
-        elif name == "CTRL_HEARTBEAT":
-            hbs.append(values[0])
-    window = time.monotonic() - start
-    return Observation(
-        window_s=window,
-        counts=counts,
-        rejected={k: v for k, v in rx.stats.by_reason().items() if k != "unknown_id"},
-        drive_state=state,
-        drive_fault=faults,
-        encoder_counts=enc,
-        heartbeat_states=hbs,
-        busy_s=busy,
-        bitrate=bitrate,
-    )
+        if msg is not None:
+            tally.add(msg)
+    return tally.observation(time.monotonic() - start)
 
 
 @dataclass
@@ -771,7 +1275,7 @@ class _Jog:
             )
         for k in (1, 2):
             if self.s.state[k] == DriveState.FAULT:
-                raise JogStop(f"drive {k} FAULT ({fault_names(self.s.fault[k])})")
+                raise JogStop(f"drive {k} FAULT ({self.s.link.fault_text(k)})")
         return rd
 
     def pd(self, rd: _Reading, sign: float) -> float:
@@ -849,8 +1353,7 @@ class _Jog:
             t_last = tail[-1].t
             direction = -1.0  # drive 1's rotor leaves its positive flank for the negative one
             a_g = self.g * math.sin(theta_h) / (self.j + self.jm)
-            t_step = self.s.send("DRV1_CMD", direction * tau, int(DriveMode.TORQUE))
-            self.s.send("DRV2_CMD", 0.0, int(DriveMode.DISABLE))
+            t_step = self.s.cycle(direction * tau, None)
             times, excess = [], []
             while True:
                 rd = self.reading()
@@ -985,22 +1488,31 @@ def to_json(items: Sequence[Item], verdict: Verdict, extra: dict[str, Any]) -> d
 
 def cmd_check(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
+    if args.profile is not None:
+        scenario = scenario.with_drive(profile=args.profile)
     limits = None
     if args.jog:
         limits = check_jog_limits(scenario, args.torque_limit, args.envelope_rad)
     elif args.torque_limit is not None or args.envelope_rad is not None:
         raise CheckError("--torque-limit and --envelope-rad go with --jog")
     codec = Codec.load(args.dbc)
+    check_profile(scenario, codec)
+    apply_rig_bus(args, scenario.bus)  # a rig file's [bus]: what the command line leaves out
     bitrate = int(args.bitrate or DEFAULT_BITRATE)
     bus = open_bus(args.interface, args.channel, args.bitrate, **bus_kwargs(args.bus_kwargs))
-    extra: dict[str, Any] = {"scenario": scenario.name, "bitrate": bitrate}
+    profile = scenario.drive.profile
+    extra: dict[str, Any] = {"scenario": scenario.name, "profile": profile, "bitrate": bitrate}
+    if profile == "odrive":
+        extra["odrive_nodes"] = list(odrive_nodes(scenario))
+    # The cansend line of the advice names a SocketCAN interface: this one, or a placeholder.
+    channel = str(args.channel) if args.interface == "socketcan" and args.channel else "can0"
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         obs = listen(bus, codec, scenario, args.listen_s, bitrate)
-        items = judge_passive(obs, codec, scenario)
+        items = judge_passive(obs, codec, scenario, channel)
         extra["passive"] = dataclasses.asdict(obs) | {"encoder_counts": len(obs.encoder_counts)}
         if limits is not None:
-            session = BusSession(bus, codec, scenario)
+            session = BusSession(bus, codec, scenario, drive_link(scenario, codec))
 
             def on_signal(signum: int, _frame: Any) -> None:
                 session.stop_reason = f"stopped by {signal.Signals(signum).name}"
@@ -1039,7 +1551,17 @@ def add_check_command(subparsers: argparse._SubParsersAction) -> None:
     )
     add_bus_arguments(p)
     p.add_argument("--scenario", default="paper", help="packaged scenario name or TOML file")
-    p.add_argument("--dbc", help="CAN database (default: the packaged dadhil.dbc)")
+    p.add_argument(
+        "--dbc",
+        help="CAN database of the encoder, heartbeat and ESTOP, and of the drives with "
+        "--profile dadhil (default: the packaged dadhil.dbc)",
+    )
+    p.add_argument(
+        "--profile",
+        choices=("dadhil", "odrive"),
+        help="the drives' protocol: dadhil (our DBC, E2E) or odrive (CAN Simple 0.6 at the "
+        "scenario's drive.odrive_node1/2); default: the scenario's [drive] profile",
+    )
     p.add_argument(
         "--listen-s",
         type=number(0.1, 60),

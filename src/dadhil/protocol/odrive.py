@@ -63,6 +63,8 @@ from dadhil.protocol.codec import DlcError, SignalRangeError, SignalValueError, 
 __all__ = [
     "CMD_BITS",
     "DLC",
+    "ENCODER_ESTIMATES_CYCLE_S",
+    "HEARTBEAT_CYCLE_S",
     "MAX_NODE_ID",
     "MESSAGE_NAMES",
     "AxisError",
@@ -96,6 +98,12 @@ CMD_BITS = 5
 """Low bits of the arbitration ID that carry the command; the node ID sits above."""
 MAX_NODE_ID = 0x3F
 """Largest node ID of an 11-bit CAN Simple ID (6 bits)."""
+HEARTBEAT_CYCLE_S = 0.1
+"""Heartbeat period of the firmware's default (``heartbeat_msg_rate_ms`` = 100; the
+GenMsgCycleTime of dbc/odrive-cansimple.dbc)."""
+ENCODER_ESTIMATES_CYCLE_S = 0.01
+"""Get_Encoder_Estimates period of the firmware's default (``encoder_msg_rate_ms`` = 10;
+the GenMsgCycleTime of dbc/odrive-cansimple.dbc)."""
 _CMD_MASK = (1 << CMD_BITS) - 1
 _MAX_STANDARD_ID = 0x7FF
 _E = TypeVar("_E", bound=enum.IntEnum)
