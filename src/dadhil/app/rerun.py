@@ -245,8 +245,33 @@ def add_rerun_command(subparsers: argparse._SubParsersAction) -> None:
         "to the controller again, offline, and compare its torque commands with the recorded "
         "ones cycle by cycle: max_torque_diff is 0 for the same scenario and version.",
     )
-    p.add_argument("file", metavar="FILE.mcap", help="a recording of dadhil run/hil --record")
+    p.add_argument(
+        "files",
+        nargs="+",
+        metavar="FILE.mcap",
+        help="recordings of dadhil run/hil --record; several (or --scheduler): re-run on Dask "
+        "and tabulated, one row per log",
+    )
     p.add_argument("--scenario", help="re-run this scenario instead of the recorded one")
     p.add_argument("--json", metavar="OUT.json", help="write the comparison")
+    p.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:8786",
+        help="re-run the logs on this Dask cluster (default: a LocalCluster for several logs)",
+    )
+    p.add_argument(
+        "--workers", type=int, help="LocalCluster worker processes (default: one per core)"
+    )
     p.add_argument("--quiet", action="store_true", help="print nothing on success")
-    p.set_defaults(func=cmd_rerun)
+    p.set_defaults(func=cmd_rerun_files)
+
+
+def cmd_rerun_files(args: argparse.Namespace) -> int:
+    """One log in this process (:func:`cmd_rerun`), several or ``--scheduler`` on Dask."""
+    if len(args.files) > 1 or args.scheduler:
+        from dadhil.app.rerun_batch import cmd_rerun_batch
+
+        return cmd_rerun_batch(args)
+    if args.workers:
+        raise DadhilError("--workers: only for several logs or --scheduler")
+    return cmd_rerun(argparse.Namespace(**{**vars(args), "file": args.files[0]}))
