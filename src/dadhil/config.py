@@ -349,6 +349,24 @@ class Scenario:
     limits: LimitsConfig = LimitsConfig()
     faults: tuple[FaultConfig, ...] = ()
     bus: BusConfig = BusConfig()
+    design: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def for_design(self) -> Scenario:
+        """The scenario as the controller is designed for it: ``[design.SECTION]`` keys
+        (the model the designer believes: plant, loop, encoder, drive) in place of the
+        truth's. Without a ``[design]`` table, the scenario itself."""
+        if not self.design:
+            return self
+        changes = {
+            key: _build(
+                _SECTIONS[key],
+                {**_as_table(getattr(self, key)), **table},
+                self.source,
+                f"design.{key}",
+            )
+            for key, table in self.design.items()
+        }
+        return dataclasses.replace(self, design={}, **changes)
 
     def with_controller(self, **changes: Any) -> Scenario:
         """A copy with controller fields replaced (validated like a file)."""
@@ -419,7 +437,11 @@ _SECTIONS: dict[str, type] = {
     "limits": LimitsConfig,
     "bus": BusConfig,
 }
-_TOP_KEYS = {"name", "description", "duration_s", "seed", "base", "disturbance", "best", "fault"}
+_TOP_KEYS = {
+    "name", "description", "duration_s", "seed", "base", "disturbance", "best", "fault", "design",
+}  # fmt: skip
+DESIGN_SECTIONS = ("plant", "loop", "encoder", "drive")
+"""The sections a ``[design]`` table may override: what the controller design reads."""
 
 
 def _as_table(obj: Any) -> dict[str, Any]:
@@ -571,6 +593,15 @@ def load_scenario(name_or_path: str) -> Scenario:
     best = raw.get("best", {})
     if not isinstance(best, dict):
         raise ConfigError(f"{source}: [best] must be a table of controller keys")
+    design = raw.get("design", {})
+    if not isinstance(design, dict) or not all(isinstance(v, dict) for v in design.values()):
+        raise ConfigError(f"{source}: [design] must hold tables ([design.plant], ...)")
+    unknown_design = sorted(set(design) - set(DESIGN_SECTIONS))
+    if unknown_design:
+        raise ConfigError(
+            f"{source}: unknown section design.{unknown_design[0]} "
+            f"(allowed: {', '.join(DESIGN_SECTIONS)})"
+        )
     scenario = Scenario(
         name=str(raw.get("name", Path(name_or_path).stem)),
         description=str(raw.get("description", "")),
@@ -580,9 +611,11 @@ def load_scenario(name_or_path: str) -> Scenario:
         best=dict(best),
         source=source,
         faults=faults,
+        design={k: dict(v) for k, v in design.items() if v},
         **sections,
     )
     _check_consistency(scenario)
+    _check_consistency(scenario.for_design())  # validate [design] now, and its sections
     if best:
         scenario.with_controller(**best)  # validate [best] now, not at compare time
     return scenario
@@ -698,6 +731,9 @@ def dump_scenario(scenario: Scenario) -> str:
     if scenario.best:
         lines += ["", "[best]"]
         lines += [f"{k} = {_toml_value(v)}" for k, v in scenario.best.items()]
+    for key, table in scenario.design.items():
+        lines += ["", f"[design.{key}]"]
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items()]
     for name, items in (("disturbance", scenario.disturbances), ("fault", scenario.faults)):
         for item in items:
             lines += ["", f"[[{name}]]"]

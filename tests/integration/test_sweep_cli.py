@@ -38,12 +38,19 @@ time_s = 0.75
 torque_nm = 0.2
 """
 
-# Keys the design does not read: a worst run's file is reproduced exactly by dadhil sim.
+# Keys the design reads (inertia, command delay) and keys it does not: a worst run's
+# file is reproduced exactly by dadhil sim either way (its [design.*] tables).
 SPEC = """
 samples = 12
 seed = 5
 designs = ["scenario", "best"]
 worst = 2
+[vary."plant.load_inertia_kg_m2"]
+dist = "uniform"
+relative = [0.7, 1.3]
+[vary."loop.command_delay_s"]
+dist = "uniform"
+relative = [0.5, 1.0]
 [vary."plant.backlash_half_gap_rad"]
 dist = "log_uniform"
 relative = [0.5, 2.0]

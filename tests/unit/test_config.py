@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+import re
+
 import pytest
 
-from dadhil.config import builtin_scenarios, load_scenario
+from dadhil.config import builtin_scenarios, dump_scenario, load_scenario
 from dadhil.errors import ConfigError
 
 
@@ -119,3 +122,36 @@ def _raised(fn) -> ConfigError:
     with pytest.raises(ConfigError) as e:
         fn()
     return e.value
+
+
+def test_a_design_table_is_the_model_the_controller_is_designed_for(tmp_path):
+    f = tmp_path / "mismatch.toml"
+    f.write_text(
+        'base = "paper"\n[plant]\nload_inertia_kg_m2 = 0.03\n'
+        "[design.plant]\nload_inertia_kg_m2 = 0.02\n[design.loop]\ncommand_delay_s = 0.0005\n"
+    )
+    s = load_scenario(str(f))
+    assert s.plant.load_inertia_kg_m2 == 0.03  # the truth
+    model = s.for_design()
+    assert model.plant.load_inertia_kg_m2 == 0.02 and model.loop.command_delay_s == 0.0005
+    assert model.plant.gear_ratio == s.plant.gear_ratio  # the rest: the truth's
+    assert load_scenario("paper").for_design() == load_scenario("paper")
+    again = tmp_path / "again.toml"
+    again.write_text(dump_scenario(s))
+    assert load_scenario(str(again)).for_design() == dataclasses.replace(model, source=str(again))
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("[design.controller]\nbias_nm = 0.1\n", "design.controller"),
+        ("[design.plant]\nmass = 1\n", "design.plant.mass"),
+        ("[design.loop]\ncommand_delay_s = -1\n", "design.loop.command_delay_s"),
+        ("design = 3\n", "[design]"),
+    ],
+)
+def test_a_bad_design_table_is_one_error_naming_the_key(tmp_path, text, needle):
+    f = tmp_path / "bad.toml"
+    f.write_text('base = "paper"\n' + text)
+    with pytest.raises(ConfigError, match=re.escape(needle)):
+        load_scenario(str(f))

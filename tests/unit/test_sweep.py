@@ -13,7 +13,6 @@ from dadhil.app.sweep import (
     SweepResult,
     SweepRow,
     auto_batch_size,
-    design_keys,
     plan_sweep,
     robustness,
     rows_csv,
@@ -81,8 +80,12 @@ def test_a_row_is_the_nominal_design_on_the_truth_plant(plan, result, short) -> 
     row = result.rows[2]  # sample 1, design "scenario"
     truth = truth_scenario(short, plan.spec, plan.samples[1])
     assert simulate(truth, build_controller(short)).metrics == row.metrics
+    # the truth scenario says so itself ([design]): dadhil sim of it is the row
+    assert simulate(truth).metrics == row.metrics
     # designed for the truth instead, the same plant gives another figure: the design is fixed
-    assert simulate(truth).metrics != row.metrics
+    import dataclasses
+
+    assert simulate(dataclasses.replace(truth, design={})).metrics != row.metrics
     assert result.nominal["scenario"].metrics == simulate(short).metrics
     assert result.nominal["scenario"].index == NOMINAL
 
@@ -98,10 +101,31 @@ def test_the_csv_reads_back_exactly(result) -> None:
         assert float(line["saturation_s"]) == row.saturation_s
 
 
-def test_design_keys_names_what_the_design_reads(plan) -> None:
-    # inertia enters J_e of the design model; the gap is the truth plant's alone
-    assert design_keys(plan, "scenario") == ["plant.load_inertia_kg_m2"]
-    assert design_keys(plan, "pid") == ["plant.load_inertia_kg_m2"]
+def test_a_truth_scenario_keeps_the_nominal_design_in_its_design_tables(plan) -> None:
+    """Written and read back (dump_scenario, load_scenario), a run's truth scenario
+    designs the controller the sweep ran: the nominal one, whatever was varied."""
+    import pickle
+
+    from dadhil.config import dump_scenario
+    from dadhil.control.controller import build_controller
+
+    truth = plan.truths["scenario"][0]
+    nominal = plan.designs["scenario"]
+    varied = truth.plant.load_inertia_kg_m2
+    assert varied != nominal.plant.load_inertia_kg_m2  # or this checks nothing
+    assert truth.design == {"plant": {k.split(".")[1]: getattr(nominal.plant, k.split(".")[1])
+                                      for k in plan.spec.keys}}  # fmt: skip
+    assert truth.for_design().plant == nominal.plant
+    path = Path(plan.scenario.source).parent / "truth.toml"
+    path.write_text(dump_scenario(truth))
+    again = load_scenario(str(path))
+    assert again.plant.load_inertia_kg_m2 == varied
+    base = pickle.dumps(plan.controllers["scenario"])
+    assert pickle.dumps(build_controller(again)) == base
+    # Without the table the file would design for its own truth: a different controller.
+    import dataclasses
+
+    assert pickle.dumps(build_controller(dataclasses.replace(again, design={}))) != base
 
 
 def _row(index: int, steady: float, crossings: int, values: tuple[float, float]) -> SweepRow:

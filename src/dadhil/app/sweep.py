@@ -28,13 +28,11 @@ Exactness
     a fresh copy of the designed controller, so the rows do not depend on the
     batching, the engine or the worker count. Rows are sorted by sample index.
 
-Limits
-    ``dadhil sim`` designs its controller from the scenario file it is given.
-    A worst run whose varied keys do not enter the design (gap, stiffness,
-    drive lag, load steps, ...) is reproduced by ``dadhil sim`` exactly; one
-    that varies a key the design reads (inertia, friction, command delay, ...)
-    is not, because the file cannot say "designed for the nominal plant".
-    The summary names those keys (:func:`design_keys`).
+Worst runs
+    Each is written as a scenario file: the run's truth plant in its sections
+    and, in ``[design.*]`` tables, the nominal values of the varied keys the
+    controller was designed for (:meth:`~dadhil.config.Scenario.for_design`), so
+    ``dadhil sim --scenario FILE`` re-runs it exactly, whatever was varied.
 """
 
 from __future__ import annotations
@@ -48,7 +46,6 @@ import io
 import logging
 import math
 import os
-import pickle
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -70,7 +67,6 @@ from dadhil.control.sweepspec import (
     nominal_value,
     percentiles,
     truth_scenario,
-    with_values,
 )
 from dadhil.errors import DadhilError
 from firmware_sim.plant import advance, initial_state, plant_params
@@ -423,35 +419,6 @@ def worst_rows(result: SweepResult, design: str, count: int) -> list[SweepRow]:
     return sorted(result.design_rows(design), key=badness)[:count]
 
 
-def design_keys(plan: SweepPlan, design: str) -> list[str]:
-    """The spec's keys that change the design when the scenario's value changes.
-
-    Each key is set alone to the far end of its range (or 1.5 x a normal's sd off
-    nominal) and the controller designed for it is compared with the nominal one.
-    """
-    base = pickle.dumps(plan.controllers[design])
-    scenario = plan.designs[design]
-    out = []
-    for p in plan.spec.vary:
-        nominal = nominal_value(scenario, p.key)
-        if p.dist == "normal":
-            spread = p.sd * abs(nominal) if p.relative else p.sd
-            candidates = [nominal + 1.5 * spread, nominal - 1.5 * spread]
-        else:
-            candidates = list(p.bounds(nominal))
-        for value in candidates:
-            if value == nominal:
-                continue
-            try:
-                probe = with_values(scenario, {p.key: value}, "probe")
-            except DadhilError:
-                continue
-            if pickle.dumps(build_controller(probe)) != base:
-                out.append(p.key)
-                break
-    return out
-
-
 # ------------------------------------------------------------------ files
 
 
@@ -514,23 +481,14 @@ def worst_scenario(plan: SweepPlan, row: SweepRow, rank: int) -> Scenario:
     )
 
 
-def worst_file_text(plan: SweepPlan, row: SweepRow, rank: int, entering: Sequence[str]) -> str:
+def worst_file_text(plan: SweepPlan, row: SweepRow, rank: int) -> str:
     head = [
         f"# dadhil sweep: worst run {rank} of design {row.design}: sample {row.index}, "
         f"rmse_steady_rad {row.metrics['rmse_steady_rad']!r}, "
         f"gap_crossings {row.metrics['gap_crossings']}",
-        "# Reproduce: dadhil sim --scenario THIS_FILE",
+        "# Reproduce: dadhil sim --scenario THIS_FILE ([design.*]: the nominal model the",
+        "# controller was designed for; the other sections: this run's truth plant)",
     ]
-    changed = [
-        k
-        for k, v in zip(plan.spec.keys, row.values, strict=True)
-        if k in entering and v != nominal_value(plan.scenario, k)
-    ]
-    if changed:
-        head.append(
-            f"# Not exactly: dadhil sim designs for this file's {', '.join(changed)}; "
-            "the sweep's controller was designed for the nominal value."
-        )
     return "\n".join(head) + "\n" + dump_scenario(worst_scenario(plan, row, rank))
 
 
@@ -619,16 +577,13 @@ def summary_markdown(result: SweepResult, files: dict[str, list[str]]) -> str:
                 + " | ".join(f"{f:.1%}" for f in b.fail)
                 + " |"
             )
-        entering = design_keys(plan, d)
         worst = worst_rows(result, d, spec.worst)
         if worst:
             lines += [
                 "",
-                f"Worst runs (missing a goal first, then by gap crossings and rmse_steady_rad); "
-                f"reproduce one with "
-                f"`dadhil sim --scenario FILE`. Keys the design reads: "
-                f"{', '.join(entering) or 'none'}"
-                + (" (a run varying them is not reproduced exactly)." if entering else "."),
+                "Worst runs (missing a goal first, then by gap crossings and rmse_steady_rad); "
+                "`dadhil sim --scenario FILE` re-runs one exactly (its `[design.*]` tables "
+                "hold the nominal model the controller was designed for).",
                 "",
                 "| rank | sample | rmse_steady_rad | gap crossings | saturated [s] | "
                 + " | ".join(spec.keys)
@@ -699,10 +654,9 @@ def write_outputs(result: SweepResult, out_dir: Path) -> dict[str, Path]:
     worst_dir.mkdir(parents=True, exist_ok=True)
     files: dict[str, list[str]] = {}
     for d in plan.designs:
-        entering = design_keys(plan, d)
         for rank, row in enumerate(worst_rows(result, d, plan.spec.worst), 1):
             name = f"worst/{d}-{rank}-sample{row.index}.toml"
-            write_text(out_dir / name, worst_file_text(plan, row, rank, entering), "scenario")
+            write_text(out_dir / name, worst_file_text(plan, row, rank), "scenario")
             files.setdefault(d, []).append(name)
     write_text(out_dir / "sweep.csv", rows_csv(result), "CSV")
     write_text(out_dir / "spec.toml", plan.spec.text, "spec")

@@ -345,7 +345,10 @@ class PidController:
 
 
 def build_controller(scenario: Scenario) -> RegulatorController | PidController:
-    """The controller the scenario's ``[controller]`` section describes."""
+    """The controller the scenario's ``[controller]`` section describes, designed for
+    the scenario's model (:meth:`~dadhil.config.Scenario.for_design`: its ``[design]``
+    values where it gives them, else the truth's)."""
+    scenario = scenario.for_design()
     if scenario.controller.law == "pid":
         return PidController(design_pid(scenario), scenario)
     return RegulatorController(design_regulator(scenario), scenario)

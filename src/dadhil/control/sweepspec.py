@@ -53,6 +53,7 @@ import numpy as np
 # The config module's own field validation: a truth scenario is checked exactly as
 # a file would be (a public Scenario.with_values there would replace these).
 from dadhil.config import (
+    DESIGN_SECTIONS,
     DisturbanceEvent,
     DriveConfig,
     EncoderConfig,
@@ -524,7 +525,16 @@ def truth_scenario(scenario: Scenario, spec: SweepSpec, sample: Sample) -> Scena
     """The truth plant of one sample: the scenario with the sample's values and seed."""
     source = f"{spec.source} sample {sample.index}"
     out = with_values(scenario, dict(zip(spec.keys, sample.values, strict=True)), source)
-    return dataclasses.replace(out, seed=sample.seed)
+    # The controller stays designed for the nominal model: its values of the varied
+    # keys go to [design] tables, so that the file of a run (dump_scenario) is
+    # re-run by `dadhil sim` exactly, with the controller the sweep ran.
+    model = scenario.for_design()
+    design = {k: dict(v) for k, v in scenario.design.items()}
+    for key in spec.keys:
+        section, _, name = key.partition(".")
+        if section in DESIGN_SECTIONS:
+            design.setdefault(section, {})[name] = getattr(getattr(model, section), name)
+    return dataclasses.replace(out, seed=sample.seed, design=design)
 
 
 def design_scenario(scenario: Scenario, design: str) -> Scenario:
