@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
@@ -368,11 +369,45 @@ class Scenario:
         }
         return dataclasses.replace(self, design={}, **changes)
 
+    def with_values(self, values: dict[str, float], source: str | None = None) -> Scenario:
+        """A copy with these dotted keys set (``plant.gear_ratio``, ``loop.command_delay_s``,
+        ``disturbance[0].torque_nm``), validated as a file would be (``source`` names it
+        in errors). Load steps are kept in time order afterwards, as a file loads them."""
+        where = self.source if source is None else source
+        sections: dict[str, dict[str, float]] = {}
+        events = [_as_table(ev) for ev in self.disturbances]
+        for key, value in values.items():
+            match = EVENT_KEY.match(key)
+            section, _, name = key.partition(".")
+            if match and int(match.group(1)) < len(events):
+                events[int(match.group(1))][match.group(2)] = value
+            elif section in _SECTIONS and name:
+                sections.setdefault(section, {})[name] = value
+            else:
+                raise ConfigError(f"{where}: unknown key {key}")
+        changes: dict[str, Any] = {
+            section: _build(
+                _SECTIONS[section], {**_as_table(getattr(self, section)), **table}, where, section
+            )
+            for section, table in sections.items()
+        }
+        if any(EVENT_KEY.match(k) for k in values):
+            built = [
+                _build(DisturbanceEvent, ev, where, f"disturbance[{i}]")
+                for i, ev in enumerate(events)
+            ]
+            changes["disturbances"] = tuple(sorted(built, key=lambda e: e.time_s))
+        out = dataclasses.replace(self, **changes)
+        _check_consistency(out)
+        return out
+
     def with_controller(self, **changes: Any) -> Scenario:
         """A copy with controller fields replaced (validated like a file)."""
         merged = {**_as_table(self.controller), **changes}
         ctrl = _build(ControllerConfig, merged, self.source, "controller")
-        return dataclasses.replace(self, controller=ctrl)
+        scenario = dataclasses.replace(self, controller=ctrl)
+        _check_consistency(scenario)
+        return scenario
 
     def with_loop(self, *, rate_hz: float | None = None) -> Scenario:
         """A copy at another loop rate (validated like a file; None: unchanged).
@@ -440,6 +475,8 @@ _SECTIONS: dict[str, type] = {
 _TOP_KEYS = {
     "name", "description", "duration_s", "seed", "base", "disturbance", "best", "fault", "design",
 }  # fmt: skip
+EVENT_KEY = re.compile(r"^disturbance\[(\d+)\]\.(time_s|torque_nm)$")
+"""A load step's key in :meth:`Scenario.with_values`: ``disturbance[INDEX].FIELD``."""
 DESIGN_SECTIONS = ("plant", "loop", "encoder", "drive")
 """The sections a ``[design]`` table may override: what the controller design reads."""
 

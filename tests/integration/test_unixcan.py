@@ -488,7 +488,14 @@ def test_peers_that_stop_reading_never_slow_a_sender(base: Path) -> None:
             wait_until(lambda: stat_file.read_text().rsplit(")", 1)[1].split()[0] == "T")
 
             durations, stalls, sleeps = [], [], 0
-            assert threading.active_count() == 1, "a send could wait for another thread's GIL"
+            # No other thread that could take the GIL from a send. An earlier test's Dask
+            # client leaves its offload executor's idle thread behind (it waits on a queue).
+            others = [
+                t.name
+                for t in threading.enumerate()
+                if t is not threading.main_thread() and not t.name.startswith("Dask-Offload")
+            ]
+            assert not others, f"a send could wait for another thread's GIL: {others}"
             gc.disable()  # the collector would be this process's pause, not the bus's
             try:
                 with fail_if_blocked(30.0), cpu_wait_clock() as cpu_wait:

@@ -354,3 +354,21 @@ def test_disarm_estops_an_axis_that_stays_in_closed_loop(stuck: bool) -> None:
     else:
         assert not estops & set(heard)
         assert took < OdriveLink.disarm_window_s
+
+
+def test_encoder_estimates_are_required_at_the_loop_rate_when_they_are_the_reading() -> None:
+    from dadhil.app.check import AxisObservation, judge_estimates
+
+    window = 2.0
+    default_rate = AxisObservation(node_id=1, estimates=200)  # the firmware's 10 ms
+    informative = judge_estimates(1, default_rate, window)
+    assert informative.verdict is Verdict.PASS
+    assert judge_estimates(1, AxisObservation(node_id=1), window).verdict is Verdict.SKIP
+    # The controller reads them (drive.angle_source = motor): every 1 ms period.
+    slow = judge_estimates(1, default_rate, window, needed_period_s=0.001)
+    assert slow.verdict is Verdict.FAIL
+    assert "encoder_msg_rate_ms = 1" in slow.advice
+    silent = judge_estimates(2, AxisObservation(node_id=2), window, needed_period_s=0.001)
+    assert silent.verdict is Verdict.FAIL and "angle_source" in silent.advice
+    on_time = judge_estimates(1, AxisObservation(node_id=1, estimates=2000), window, 10**6, 0.001)
+    assert on_time.verdict is Verdict.PASS

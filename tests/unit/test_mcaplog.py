@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import logging
 import math
 import shutil
 import struct
@@ -412,6 +413,9 @@ def test_a_chunk_reaches_the_file_within_the_interval(tmp_path: Path, codec: Cod
 def test_the_reader_reads_a_cut_file_to_its_last_chunk(
     tmp_path: Path, codec: Codec, caplog: pytest.LogCaptureFixture
 ) -> None:
+    # Whatever an earlier in-process CLI run set the bus loggers to (dadhil's own
+    # command line keeps them at ERROR).
+    caplog.set_level(logging.WARNING, logger="dadhil.bus.mcaplog")
     path = tmp_path / "x.mcap"
     frames = bus_frames(codec, 2000)
     write(path, frames, chunk_size=8 * 1024, flush_interval_s=0, decode=False, message_index=True)

@@ -389,3 +389,22 @@ def test_out_of_range_integers_cannot_be_packed():
 def test_random_bytes_never_raise_anything_but_a_frame_error(cmd, data):
     with contextlib.suppress(FrameError):
         PARSERS[cmd](data)
+
+
+def test_axis_requests_read_as_the_vendor_dbc_says_they_should():
+    """What the controller and dadhil check send to arm and disarm an axis, read with the
+    vendor's DBC: torque control in passthrough, then closed loop; IDLE to rest."""
+    arm = od.axis_request(3, closed_loop=True)
+    rest = od.axis_request(3, closed_loop=False)
+    decoded = [
+        (
+            VENDOR.get_message_by_frame_id(fid).name,
+            VENDOR.decode_message(fid, data, decode_choices=False),
+        )
+        for fid, data in arm + rest
+    ]
+    assert decoded == [
+        ("Axis3_Set_Controller_Mode", {"Control_Mode": 1, "Input_Mode": 1}),
+        ("Axis3_Set_Axis_State", {"Axis_Requested_State": 8}),
+        ("Axis3_Set_Axis_State", {"Axis_Requested_State": 1}),
+    ]

@@ -24,7 +24,8 @@ Drive profiles (``--profile``, default the scenario's ``[drive] profile``; docs/
     the CTRL_HEARTBEAT and ESTOP are the DBC's in both. For ``odrive`` the
     passive part reports each axis's Heartbeat rate against the firmware
     default (:data:`~dadhil.protocol.odrive.HEARTBEAT_CYCLE_S`), whether its
-    encoder estimates are heard (informative: the jog reads ENC_POS), its
+    encoder estimates are heard (informative: the jog reads ENC_POS; with a
+    motor-side ``drive.angle_source`` they must come every loop period), its
     state (IDLE is ready; CLOSED_LOOP_CONTROL with no controller of ours or a
     latched axis error is a FAIL naming the :class:`~dadhil.protocol.odrive.AxisError`
     flags and the operator's Clear_Errors), and any Set_Input_Torque,
@@ -104,16 +105,16 @@ Limits
     encoder and the native drives; CAN Simple 0.6 for ODrives, standard IDs,
     the node IDs of the scenario); one encoder, two drives; the gap estimate
     assumes torque-source drives (their command delay and current-loop lag
-    from the scenario) and an inelastic hit. ODrive: the axes must be calibrated and IDLE at start
-    (the check runs no calibration or startup sequence, and never sends
-    Clear_Errors); their own encoder estimates are not used. Drive 2 is asked
-    IDLE and CLOSED_LOOP_CONTROL again around every gap step; a real axis
-    enters closed loop some milliseconds after the request, which the holds
-    before drive 2 pushes (0.15 s) and before each step (0.8 s) cover; the jog
-    waits for drive 1's Heartbeat to report it. Against the emulator, run it with
-    ``--release running``: with its odrive default (``armed``) the brake only
-    lets go once both axes are armed, and the sign of drive 1 (drive 2
-    disabled) reads no motion.
+    from the scenario) and an inelastic hit. ODrive: the axes must be
+    calibrated and IDLE at start (the check runs no calibration or startup
+    sequence, and never sends Clear_Errors); the jog does not use their
+    encoder estimates. Drive 2 is asked IDLE and CLOSED_LOOP_CONTROL again
+    around every gap step; a real axis enters closed loop some milliseconds
+    after the request, which the holds before drive 2 pushes (0.15 s) and
+    before each step (0.8 s) cover; the jog waits for drive 1's Heartbeat to
+    report it. Against the emulator, run it with ``--release running``: with
+    its odrive default (``armed``) the brake only lets go once both axes are
+    armed, and the sign of drive 1 (drive 2 disabled) reads no motion.
 """
 
 from __future__ import annotations
@@ -602,9 +603,33 @@ def judge_axis_link(drive: int, axis: AxisObservation, window_s: float, bitrate:
     )
 
 
-def judge_estimates(drive: int, axis: AxisObservation, window_s: float) -> Item:
-    """Get_Encoder_Estimates: informative only (the load angle is the ENC_POS node's)."""
+def judge_estimates(
+    drive: int,
+    axis: AxisObservation,
+    window_s: float,
+    bitrate: int = DEFAULT_BITRATE,
+    needed_period_s: float | None = None,
+) -> Item:
+    """Get_Encoder_Estimates: informative when the load angle is the ENC_POS node's;
+    with a motor-side ``angle_source`` (``needed_period_s``: the loop period) they are
+    the controller's reading and must come every period."""
     name = f"DRV{drive} encoder estimates"
+    if needed_period_s is not None:
+        node = axis.node_id
+        return judge_rate(
+            name,
+            axis.estimates,
+            window_s,
+            needed_period_s,
+            bitrate,
+            sender=(
+                f"ODrive node {node}",
+                f"the controller reads its angle from them (drive.angle_source): is node "
+                f"{node} sending Get_Encoder_Estimates",
+            ),
+            reference="loop",
+            setting=f"axis.config.can.encoder_msg_rate_ms = {needed_period_s * 1e3:g}",
+        )
     rate = axis.estimates / window_s
     figures = {"count": axis.estimates, "rate_hz": rate}
     if not axis.estimates:
@@ -673,7 +698,10 @@ def judge_passive(
     if obs.profile == "odrive":
         for k, axis in sorted(obs.axes.items()):
             items.append(judge_axis_link(k, axis, obs.window_s, obs.bitrate))
-            items.append(judge_estimates(k, axis, obs.window_s))
+            source = scenario.drive.angle_source
+            reads = source == "motor" or (source == "motor1" and k == 1)
+            period = scenario.period_s if reads else None
+            items.append(judge_estimates(k, axis, obs.window_s, obs.bitrate, period))
     else:
         for name in ("DRV1_STATUS", "DRV2_STATUS"):
             cycle = codec.cycle_time_s(name)
@@ -1002,19 +1030,7 @@ class NativeLink(DriveLink):
         return fault_names(self.fault[drive])
 
 
-def drive_state_of(beat: odrive.Heartbeat) -> DriveState:
-    """An ODrive Heartbeat as a DriveState, as the supervisor maps it (docs/design.md §4.7).
-
-    An axis error is FAULT, CLOSED_LOOP_CONTROL ARMED, IDLE IDLE, anything else
-    (startup, a calibration) BOOT.
-    """
-    if beat.axis_error:
-        return DriveState.FAULT
-    if beat.axis_state is AxisState.CLOSED_LOOP_CONTROL:
-        return DriveState.ARMED
-    if beat.axis_state is AxisState.IDLE:
-        return DriveState.IDLE
-    return DriveState.BOOT
+drive_state_of = odrive.drive_state  # an ODrive Heartbeat as a DriveState, as the supervisor
 
 
 class OdriveLink(DriveLink):
@@ -1044,19 +1060,8 @@ class OdriveLink(DriveLink):
         self.malformed = 0
 
     def _request(self, drive: int, closed_loop: bool) -> list[Tx]:
-        node = self.nodes[drive]
-        out = []
-        if closed_loop:
-            mode = odrive.set_controller_mode(
-                odrive.ControlMode.TORQUE_CONTROL, odrive.InputMode.PASSTHROUGH
-            )
-            out.append(Tx(odrive.frame_id(node, OdriveCmd.SET_CONTROLLER_MODE), mode))
-        state = AxisState.CLOSED_LOOP_CONTROL if closed_loop else AxisState.IDLE
-        out.append(
-            Tx(odrive.frame_id(node, OdriveCmd.SET_AXIS_STATE), odrive.set_axis_state(state))
-        )
         self.requested[drive] = closed_loop
-        return out
+        return [Tx(fid, data) for fid, data in odrive.axis_request(self.nodes[drive], closed_loop)]
 
     def commands(self, tau1: float | None, tau2: float | None) -> list[Tx]:
         out: list[Tx] = []

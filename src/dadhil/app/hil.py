@@ -126,20 +126,8 @@ def emulator_process(
     if bitrate:
         cmd += ["-b", str(bitrate)]
     cmd += list(extra)
-    log_file = (workdir / "emulator.log").open("wb")
-    child = subprocess.Popen(
-        cmd,
-        env=env,
-        stdin=subprocess.DEVNULL,
-        stdout=log_file,
-        stderr=subprocess.STDOUT,
-        preexec_fn=die_with_parent,
-    )
-    try:
+    with _child(cmd, env, stdout=workdir / "emulator.log", stderr=subprocess.STDOUT) as child:
         yield child
-    finally:
-        _stop(child)
-        log_file.close()
 
 
 SLCAN_BITRATE = 1_000_000
@@ -153,20 +141,11 @@ def slcan_adapter_process(channel: str, env: dict[str, str], workdir: Path) -> I
     stopped on exit. Its log is ``workdir/slcan.log``.
     """
     link = workdir / "ttyCAN"
-    log_file = (workdir / "slcan.log").open("wb")
     cmd = [
         sys.executable, "-m", "dadhil.bus.slcan_adapter", "-i", "unixcan", "-c", channel,
         "--link", str(link), "-b", str(SLCAN_BITRATE),
     ]  # fmt: skip
-    child = subprocess.Popen(
-        cmd,
-        env=env,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=log_file,
-        preexec_fn=die_with_parent,
-    )
-    try:
+    with _child(cmd, env, stderr=workdir / "slcan.log") as child:
         deadline = time.monotonic() + 60.0
         while not link.exists():
             if child.poll() is not None or time.monotonic() > deadline:
@@ -175,9 +154,6 @@ def slcan_adapter_process(channel: str, env: dict[str, str], workdir: Path) -> I
                 )
             time.sleep(0.02)
         yield str(link)
-    finally:
-        _stop(child)
-        log_file.close()
 
 
 @contextlib.contextmanager
@@ -201,15 +177,7 @@ def monitor_process(
         cmd += ["-b", str(bitrate)]
     if stderr is not None:
         cmd += ["--force-terminal"]
-    child = subprocess.Popen(
-        cmd,
-        env=env,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=stderr,
-        preexec_fn=die_with_parent,
-    )
-    try:
+    with _child(cmd, env, stderr=stderr) as child:
         # Its start (imports) must not compete with the nodes' first cycles: wait for it.
         deadline = time.monotonic() + 30.0
         while (
@@ -220,8 +188,31 @@ def monitor_process(
         ):
             time.sleep(0.02)
         yield child
-    finally:
-        _stop(child)
+
+
+@contextlib.contextmanager
+def _child(
+    cmd: list[str],
+    env: dict[str, str],
+    *,
+    stdout: Path | None = None,
+    stderr: Path | int | None = subprocess.DEVNULL,
+) -> Iterator[subprocess.Popen[bytes]]:
+    """A child process of this run: no stdin, output to a log file (a Path) or as given,
+    dead with its parent (PR_SET_PDEATHSIG), and always stopped (:func:`_stop`) on exit."""
+    with contextlib.ExitStack() as stack:
+        out: Any = subprocess.DEVNULL
+        if stdout is not None:
+            out = stack.enter_context(stdout.open("wb"))
+        err: Any = stack.enter_context(stderr.open("wb")) if isinstance(stderr, Path) else stderr
+        child = subprocess.Popen(
+            cmd, env=env, stdin=subprocess.DEVNULL, stdout=out, stderr=err,
+            preexec_fn=die_with_parent,
+        )  # fmt: skip
+        try:
+            yield child
+        finally:
+            _stop(child)
 
 
 def _stop(child: subprocess.Popen[bytes]) -> None:

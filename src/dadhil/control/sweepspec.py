@@ -41,7 +41,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import re
 import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -50,19 +49,15 @@ from typing import Any, get_type_hints
 
 import numpy as np
 
-# The config module's own field validation: a truth scenario is checked exactly as
-# a file would be (a public Scenario.with_values there would replace these).
 from dadhil.config import (
     DESIGN_SECTIONS,
+    EVENT_KEY,
     DisturbanceEvent,
     DriveConfig,
     EncoderConfig,
     LoopConfig,
     PlantConfig,
     Scenario,
-    _as_table,
-    _build,
-    _check_consistency,
 )
 from dadhil.errors import ConfigError
 from dadhil.files import read_text
@@ -80,7 +75,7 @@ _SECTION_TYPES: dict[str, type] = {
     "loop": LoopConfig,
 }
 _EXCLUDED = {"plant.step_s", "loop.rate_hz", "drive.odrive_node1", "drive.odrive_node2"}
-_EVENT_KEY = re.compile(r"^disturbance\[(\d+)\]\.(time_s|torque_nm)$")
+
 _TOP_KEYS = ("samples", "seed", "method", "designs", "worst", "vary")
 _VARY_KEYS = ("dist", "relative", "absolute", "relative_sd", "absolute_sd", "points")
 
@@ -246,7 +241,7 @@ def parameter_keys(scenario: Scenario) -> list[str]:
 
 
 def _field_of(key: str) -> tuple[type, str]:
-    match = _EVENT_KEY.match(key)
+    match = EVENT_KEY.match(key)
     if match:
         return DisturbanceEvent, match.group(2)
     section, name = key.split(".", 1)
@@ -261,44 +256,11 @@ def allowed_range(key: str) -> _Allowed:
 
 
 def nominal_value(scenario: Scenario, key: str) -> float:
-    match = _EVENT_KEY.match(key)
+    match = EVENT_KEY.match(key)
     if match:
         return float(getattr(scenario.disturbances[int(match.group(1))], match.group(2)))
     section, name = key.split(".", 1)
     return float(getattr(getattr(scenario, section), name))
-
-
-def with_values(scenario: Scenario, values: dict[str, float], source: str) -> Scenario:
-    """The scenario with these keys set, validated as a file would be.
-
-    Load steps are kept in time order afterwards, as a file loads them.
-    """
-    sections: dict[str, dict[str, float]] = {}
-    events = [_as_table(ev) for ev in scenario.disturbances]
-    for key, value in values.items():
-        match = _EVENT_KEY.match(key)
-        if match:
-            events[int(match.group(1))][match.group(2)] = value
-        else:
-            section, name = key.split(".", 1)
-            sections.setdefault(section, {})[name] = value
-    changes: dict[str, Any] = {
-        section: _build(
-            _SECTION_TYPES[section],
-            {**_as_table(getattr(scenario, section)), **table},
-            source,
-            section,
-        )
-        for section, table in sections.items()
-    }
-    if any(_EVENT_KEY.match(k) for k in values):
-        built = [
-            _build(DisturbanceEvent, ev, source, f"disturbance[{i}]") for i, ev in enumerate(events)
-        ]
-        changes["disturbances"] = tuple(sorted(built, key=lambda e: e.time_s))
-    out = dataclasses.replace(scenario, **changes)
-    _check_consistency(out)
-    return out
 
 
 def _number(value: Any) -> bool:
@@ -400,7 +362,7 @@ def _parse_parameter(
                 source=source,
             )
         try:
-            with_values(scenario, {key: end}, source)
+            scenario.with_values({key: end}, source)
         except ConfigError as exc:
             raise ConfigError(
                 f"gives {key} = {end:g}: {exc.reason}",
@@ -524,7 +486,7 @@ def draw_samples(spec: SweepSpec, scenario: Scenario) -> list[Sample]:
 def truth_scenario(scenario: Scenario, spec: SweepSpec, sample: Sample) -> Scenario:
     """The truth plant of one sample: the scenario with the sample's values and seed."""
     source = f"{spec.source} sample {sample.index}"
-    out = with_values(scenario, dict(zip(spec.keys, sample.values, strict=True)), source)
+    out = scenario.with_values(dict(zip(spec.keys, sample.values, strict=True)), source)
     # The controller stays designed for the nominal model: its values of the varied
     # keys go to [design] tables, so that the file of a run (dump_scenario) is
     # re-run by `dadhil sim` exactly, with the controller the sweep ran.

@@ -811,14 +811,7 @@ class Supervisor:
             self._reject(t, name, exc)
             return
         self.axis_error[index] = beat.axis_error
-        if beat.axis_error:
-            state = DriveState.FAULT
-        elif beat.axis_state is odrive.AxisState.CLOSED_LOOP_CONTROL:
-            state = DriveState.ARMED
-        elif beat.axis_state is odrive.AxisState.IDLE:
-            state = DriveState.IDLE
-        else:  # startup, calibration: not ready yet
-            state = DriveState.BOOT
+        state = odrive.drive_state(beat)
         self.drive_state[index] = state
         self.drive_seen[index] = True
         if state is DriveState.FAULT and self.phase in (Phase.READY, Phase.RUNNING):
@@ -1007,26 +1000,9 @@ class Supervisor:
     def _request_axis(self, index: int, mode: DriveMode) -> None:
         """ODrive: torque mode is the controller mode and the closed-loop state, asked once
         (and again with each heartbeat until the axis reports it); DISABLE is IDLE."""
-        node = self.odrive_nodes[index]
-        frames = self._p.frames
-        if mode is DriveMode.TORQUE:
-            frames.append(
-                Frame(
-                    odrive.frame_id(node, odrive.OdriveCmd.SET_CONTROLLER_MODE),
-                    odrive.set_controller_mode(
-                        odrive.ControlMode.TORQUE_CONTROL, odrive.InputMode.PASSTHROUGH
-                    ),
-                )
-            )
-            state = odrive.AxisState.CLOSED_LOOP_CONTROL
-        else:
-            state = odrive.AxisState.IDLE
-        frames.append(
-            Frame(
-                odrive.frame_id(node, odrive.OdriveCmd.SET_AXIS_STATE),
-                odrive.set_axis_state(state),
-            )
-        )
+        closed_loop = mode is DriveMode.TORQUE
+        for fid, data in odrive.axis_request(self.odrive_nodes[index], closed_loop):
+            self._p.frames.append(Frame(fid, data))
         self._requested[index] = mode
 
     def _axis_requests_again(self) -> None:

@@ -58,7 +58,13 @@ import struct
 from typing import NamedTuple, TypeVar
 
 from dadhil.errors import ProtocolError
-from dadhil.protocol.codec import DlcError, SignalRangeError, SignalValueError, UnknownIdError
+from dadhil.protocol.codec import (
+    DlcError,
+    DriveState,
+    SignalRangeError,
+    SignalValueError,
+    UnknownIdError,
+)
 
 __all__ = [
     "CMD_BITS",
@@ -76,7 +82,9 @@ __all__ = [
     "InputMode",
     "OdriveCmd",
     "ProcedureResult",
+    "axis_request",
     "clear_errors",
+    "drive_state",
     "encoder_estimates",
     "estop",
     "frame_id",
@@ -501,3 +509,34 @@ def parse_estop(data: bytes | bytearray, arbitration_id: int | None = None) -> N
         DlcError: not empty.
     """
     _check_length(OdriveCmd.ESTOP, data, arbitration_id)
+
+
+# ------------------------------------------------- a torque-mode master's use of the axes
+
+
+def axis_request(node_id: int, closed_loop: bool) -> list[tuple[int, bytes]]:
+    """The frames that ask an axis for torque control or for rest, in order.
+
+    Closed loop: Set_Controller_Mode (TORQUE_CONTROL, PASSTHROUGH: Set_Input_Torque
+    acts at once), then Set_Axis_State (CLOSED_LOOP_CONTROL). Rest: Set_Axis_State
+    (IDLE). The controller node and ``dadhil check`` arm and disarm with these.
+    """
+    out = []
+    if closed_loop:
+        mode = set_controller_mode(ControlMode.TORQUE_CONTROL, InputMode.PASSTHROUGH)
+        out.append((frame_id(node_id, OdriveCmd.SET_CONTROLLER_MODE), mode))
+    state = AxisState.CLOSED_LOOP_CONTROL if closed_loop else AxisState.IDLE
+    out.append((frame_id(node_id, OdriveCmd.SET_AXIS_STATE), set_axis_state(state)))
+    return out
+
+
+def drive_state(beat: Heartbeat) -> DriveState:
+    """A Heartbeat as a drive's state (docs/design.md §4.7): an axis error is FAULT,
+    CLOSED_LOOP_CONTROL ARMED, IDLE IDLE, anything else (startup, a calibration) BOOT."""
+    if beat.axis_error:
+        return DriveState.FAULT
+    if beat.axis_state is AxisState.CLOSED_LOOP_CONTROL:
+        return DriveState.ARMED
+    if beat.axis_state is AxisState.IDLE:
+        return DriveState.IDLE
+    return DriveState.BOOT
