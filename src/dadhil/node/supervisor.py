@@ -68,20 +68,19 @@ from typing import Any, NamedTuple
 
 from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
+from dadhil.node.drives import Frame, drive_profile
 from dadhil.node.limits import LimitRule, SensorCheck
 from dadhil.protocol import odrive
 from dadhil.protocol.codec import (
     Codec,
     ControllerState,
     CounterJumpError,
-    DriveFault,
     DriveMode,
     DriveState,
     EstopReason,
     FrameError,
     Node,
     SignalValueError,
-    fault_names,
 )
 
 log = logging.getLogger("dadhil.node")
@@ -172,13 +171,6 @@ class SupervisorOptions:
     bus_time_is_plant_time: bool = True  # realtime: frames' bus times follow the plant's clock
 
 
-class Frame(NamedTuple):
-    """A frame to send: standard 11-bit ID and payload."""
-
-    frame_id: int
-    data: bytes
-
-
 class PhaseChange(NamedTuple):
     t: float
     old: Phase
@@ -230,11 +222,12 @@ def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str
     would otherwise fill the node's receive queue before its first cycle. With
     the ``odrive`` drive profile, the two axes' heartbeats too.
     """
-    filters = codec.receiver("CTRL").can_filters()
+    rx = codec.receiver("CTRL")
+    filters = rx.can_filters()
     if scenario is not None and scenario.drive.profile == "odrive":
         drive = scenario.drive
         nodes = (drive.odrive_node1, drive.odrive_node2)
-        fids = [odrive.frame_id(node, odrive.OdriveCmd.HEARTBEAT) for node in nodes]
+        fids = drive_profile(scenario, codec, rx).filters()
         if drive.angle_source != "load":  # the reading: drive 1's estimates (and drive 2's)
             used = nodes if drive.angle_source == "motor" else nodes[:1]
             fids += [odrive.frame_id(n, odrive.OdriveCmd.GET_ENCODER_ESTIMATES) for n in used]
@@ -245,11 +238,6 @@ def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str
 
 _INT32 = 2**31
 """A reading must fit ENC_POS's Position (32-bit signed counts), whatever its source."""
-
-
-def _odrive_torque(tau: float, _mode: int) -> bytes:
-    """Set_Input_Torque: the ODrive's command (its mode is set by Set_Axis_State)."""
-    return odrive.set_input_torque(tau)
 
 
 class _Pending:
@@ -310,28 +298,16 @@ class Supervisor:
         # The drive profile (docs/design.md §4.7): what the commands, the drives'
         # reports and the arming look like on the bus; nothing else depends on it.
         self.profile = scenario.drive.profile
-        self.axis_error = [0, 0]  # the ODrive axes' latched error bits
-        self._requested: list[DriveMode | None] = [None, None]  # the mode asked of each axis
-        if self.profile == "odrive":
-            nodes = (scenario.drive.odrive_node1, scenario.drive.odrive_node2)
-            self.odrive_nodes = nodes
-            self._pack1 = self._pack2 = _odrive_torque
-            self.cmd_ids = tuple(
-                odrive.frame_id(n, odrive.OdriveCmd.SET_INPUT_TORQUE) for n in nodes
-            )
-            status = {
-                odrive.frame_id(nodes[0], odrive.OdriveCmd.HEARTBEAT): self._axis1,
-                odrive.frame_id(nodes[1], odrive.OdriveCmd.HEARTBEAT): self._axis2,
-            }
-        else:
-            self.odrive_nodes = (0, 0)
-            self._pack1 = codec.encoder("DRV1_CMD", saturate=True).pack
-            self._pack2 = codec.encoder("DRV2_CMD", saturate=True).pack
-            self.cmd_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
-            status = {
-                codec.frame_id("DRV1_STATUS"): self._status1,
-                codec.frame_id("DRV2_STATUS"): self._status2,
-            }
+        self.drives = drive_profile(scenario, codec, self.rx)
+        self._asks_modes = self.drives.asks_modes
+        self._requested: list[DriveMode | None] = [None, None]  # the mode asked of each drive
+        self.odrive_nodes = (scenario.drive.odrive_node1, scenario.drive.odrive_node2)
+        self._pack1, self._pack2 = self.drives.pack
+        self.cmd_ids = self.drives.cmd_ids
+        status = {
+            self.drives.report_ids[0]: self._report1,
+            self.drives.report_ids[1]: self._report2,
+        }
         # The angle source (docs/design.md §4.8): which frame starts a cycle and
         # carries the reading. ENC_POS's flat RUNNING path only for the load encoder.
         self.angle_source = scenario.drive.angle_source
@@ -371,7 +347,7 @@ class Supervisor:
         self.safe: Safe | None = None
         self.done = False  # the run is over (STOPPED, or SAFE complete)
         self.drive_state = [DriveState.BOOT, DriveState.BOOT]
-        self.drive_fault = [DriveFault.NONE, DriveFault.NONE]
+        self.drive_fault = [0, 0]  # the last report's fault bits (DriveFault; ODrive: axis error)
         self.drive_seen = [False, False]
         self.lost_frames = 0
         self.sequence_gaps = 0
@@ -430,9 +406,9 @@ class Supervisor:
         return self.on_frame(t, self._enc_id, data, bus_time)
 
     def on_status(self, t: float, drive: int, data: bytes | bytearray) -> Output:
-        """DRV1_STATUS (``drive`` 1) or DRV2_STATUS (2)."""
+        """Drive ``drive``'s report (1 or 2): DRVn_STATUS, or an ODrive Heartbeat."""
         p = self._begin()
-        self._status(t, drive - 1, data)
+        self._report(t, drive - 1, data)
         return p.output()
 
     def on_estop(self, t: float, data: bytes | bytearray) -> Output:
@@ -772,56 +748,24 @@ class Supervisor:
             return
         self._witness = counts
 
-    def _status1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
-        self._status(t, 0, data)
+    def _report1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
+        self._report(t, 0, data)
 
-    def _status2(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
-        self._status(t, 1, data)
+    def _report2(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
+        self._report(t, 1, data)
 
-    def _status(self, t: float, index: int, data: bytes | bytearray) -> None:
-        name = f"DRV{index + 1}_STATUS"
+    def _report(self, t: float, index: int, data: bytes | bytearray) -> None:
+        """A drive's report (DRVn_STATUS, an ODrive Heartbeat): its state; FAULT is SAFE."""
         try:
-            state, fault, _torque, _vel = self.rx.unpacker(name)(data)
+            report = self.drives.read(index, data)
         except FrameError as exc:
-            self._reject(t, name, exc)
+            self._reject(t, self.drives.report_names[index], exc)
             return
-        self.drive_state[index] = DriveState(state)
-        self.drive_fault[index] = DriveFault(fault)
+        self.drive_state[index] = report.state
+        self.drive_fault[index] = report.fault
         self.drive_seen[index] = True
-        if self.drive_state[index] is DriveState.FAULT and self.phase in (
-            Phase.READY,
-            Phase.RUNNING,
-        ):
-            self._enter_safe(
-                t, SafeCause.DRIVE_FAULT, f"DRV{index + 1} FAULT ({fault_names(fault)})"
-            )
-
-    def _axis1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
-        self._axis(t, 0, data)
-
-    def _axis2(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
-        self._axis(t, 1, data)
-
-    def _axis(self, t: float, index: int, data: bytes | bytearray) -> None:
-        """An ODrive Heartbeat: an axis error is a drive FAULT; CLOSED_LOOP_CONTROL is ARMED."""
-        name = f"DRV{index + 1} Heartbeat"
-        try:
-            beat = odrive.parse_heartbeat(bytes(data))
-        except FrameError as exc:
-            self._reject(t, name, exc)
-            return
-        self.axis_error[index] = beat.axis_error
-        state = odrive.drive_state(beat)
-        self.drive_state[index] = state
-        self.drive_seen[index] = True
-        if state is DriveState.FAULT and self.phase in (Phase.READY, Phase.RUNNING):
-            names = odrive.AxisError(beat.axis_error).name or f"0x{beat.axis_error:x}"
-            self._enter_safe(
-                t,
-                SafeCause.DRIVE_FAULT,
-                f"DRV{index + 1} (ODrive node {self.odrive_nodes[index]}) axis error "
-                f"0x{beat.axis_error:x} ({names})",
-            )
+        if report.state is DriveState.FAULT and self.phase in (Phase.READY, Phase.RUNNING):
+            self._enter_safe(t, SafeCause.DRIVE_FAULT, report.detail)
 
     def _estop_frame(
         self, t: float, data: bytes | bytearray, _bus_time: float | None = None
@@ -992,17 +936,15 @@ class Supervisor:
             Frame(ids[1], self._pack2(tau2, wire[mode2])),
         )
         self._held = (tau1, tau2, mode1, mode2)
-        if self.profile == "odrive":
+        if self._asks_modes:
             for index, mode in ((0, mode1), (1, mode2)):
                 if mode is not self._requested[index]:
                     self._request_axis(index, mode)
 
     def _request_axis(self, index: int, mode: DriveMode) -> None:
-        """ODrive: torque mode is the controller mode and the closed-loop state, asked once
-        (and again with each heartbeat until the axis reports it); DISABLE is IDLE."""
-        closed_loop = mode is DriveMode.TORQUE
-        for fid, data in odrive.axis_request(self.odrive_nodes[index], closed_loop):
-            self._p.frames.append(Frame(fid, data))
+        """Ask drive ``index`` for ``mode`` (a profile that asks apart from the commands:
+        the ODrive's closed loop for TORQUE, IDLE for DISABLE), and remember it."""
+        self._p.frames.extend(self.drives.request(index, mode))
         self._requested[index] = mode
 
     def _axis_requests_again(self) -> None:
@@ -1022,7 +964,7 @@ class Supervisor:
             Frame(self._hb.frame_id, self._hb.pack(int(HEARTBEAT_STATE[self.phase])))
         )
         self._last_hb = t
-        if self.profile == "odrive":
+        if self._asks_modes:
             self._axis_requests_again()
 
     def _set_phase(self, t: float, phase: Phase) -> None:
@@ -1049,7 +991,7 @@ class Supervisor:
 
     def _disarm(self, t: float) -> None:
         self._commands(0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
-        if self.profile == "odrive":  # IDLE again with every disarm, not only the first
+        if self._asks_modes:  # asked again with every disarm, not only the first
             for index in (0, 1):
                 if self.drive_state[index] is DriveState.ARMED:
                     self._request_axis(index, DriveMode.DISABLE)
@@ -1071,10 +1013,7 @@ class Supervisor:
                 )
                 data = self._estop.pack(int(Node.CTRL), int(self.estop_reason))
                 self._p.frames.append(Frame(self._estop.frame_id, data))
-                if self.profile == "odrive":  # the axes' own Estop (latches an error)
-                    for node in self.odrive_nodes:
-                        fid = odrive.frame_id(node, odrive.OdriveCmd.ESTOP)
-                        self._p.frames.append(Frame(fid, odrive.estop()))
+                self._p.frames.extend(self.drives.estop_frames())  # ODrive: each axis's
                 self.estop_sent = True
             self.done = True
 
