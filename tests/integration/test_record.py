@@ -162,6 +162,25 @@ def test_rerun_of_a_bad_file_is_one_line_exit_2(
     assert message.lower() in lines[0].lower()
 
 
+def test_rerun_of_a_cut_recording_says_what_it_read(
+    recorded: tuple[Path, dict], tmp_path: Path
+) -> None:
+    """A recording cut short (a recorder killed, a copy interrupted) is re-run up to
+    its last complete chunk, and the user is told so in one line, not left to guess."""
+    mcap, summary = recorded
+    data = mcap.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) * 2 // 3])
+    out = tmp_path / "rerun.json"
+    res = dadhil("rerun", str(cut), "--json", str(out))
+    assert res.returncode == 0, res.stderr
+    warned = [line for line in res.stderr.splitlines() if "complete chunks" in line]
+    assert len(warned) == 1 and "cut.mcap" in warned[0], res.stderr
+    report = json.loads(out.read_text())
+    assert 0 < report["cycles_compared"] < summary["cycles"]
+    assert report["max_torque_diff"] == 0.0
+
+
 def test_a_bad_record_path_is_refused_before_the_run(tmp_path: Path) -> None:
     for path in (tmp_path / "missing" / "run.mcap", tmp_path / "run.txt"):
         res = dadhil("hil", "--quiet", "--duration", "0.5", "--record", str(path), timeout=60)

@@ -614,6 +614,9 @@ def _configure_logging(*, quiet: bool) -> None:
         format="dadhil: %(message)s",
     )
     logging.getLogger("dadhil.bus").setLevel(logging.ERROR)
+    # A log file's own problems (a cut recording, read to its last complete chunk) are
+    # news: the reader says so once.
+    logging.getLogger("dadhil.bus.mcaplog").setLevel(logging.WARNING)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
