@@ -338,7 +338,7 @@ def build_schedule(
                 f"--loop: the frames of channel {channel!r} of {name} are all at one instant; "
                 "nothing spaces one pass from the next"
             )
-        pass_ns = _scaled(times[-1] - first_ns + int(np.median(gaps)), speed)
+        pass_ns = _scaled(times[-1] - first_ns + int(np.median(gaps.astype(np.float64))), speed)
     return Schedule(
         channel=channel,
         messages=tuple(messages),
