@@ -1289,7 +1289,8 @@ class Emulator:
                 lags.append(lag)
             if lag > self.late_threshold_s:
                 self.late_sends += 1
-            behind = int((monotonic() - t0) / period) - k
+            # Never past the duration: a run of D seconds ends at D of plant time.
+            behind = min(int((monotonic() - t0) / period), self.duration_j // n_sub) - k
             if behind >= 1:
                 # The next deadline has passed already: skip it rather than send a burst.
                 self.skipped_periods += behind

@@ -88,12 +88,41 @@ def test_a_readme_command_works_as_written(line, tmp_path):
         assert p.returncode in (0, 130, -signal.SIGINT), err
         assert "Traceback" not in err, err
         return
-    p = subprocess.run(
-        _shell(line), cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True, timeout=600
-    )
     expected = 1 if kind == "exits 1" else 0
+    for _attempt in range(3):
+        p = subprocess.run(
+            _shell(line), cwd=ROOT, env=_env(tmp_path), capture_output=True, text=True, timeout=600
+        )
+        if not (expected == 0 and p.returncode == 1 and _ended_by_a_host_stall(p.stderr)):
+            break
     assert p.returncode == expected, f"{line}\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}"
     assert "Traceback" not in p.stderr, p.stderr
+
+
+# The timing rules a host stall trips (README, "This machine stalls"): the encoder's
+# timeout, the drives' command watchdog (native TIMEOUT, ODrive WATCHDOG_TIMER_EXPIRED)
+# and heartbeat timeout. A realtime run that one of them ended is the rule working on
+# a stalled host, not the command failing: it is run again, three times in all.
+# Any other end (another SAFE cause, exit 2, a traceback) fails at once.
+_STALL_FAULT = re.compile(
+    r"^dadhil: fault: (encoder timeout|DRV\d .*(TIMEOUT|HEARTBEAT|WATCHDOG_TIMER_EXPIRED))",
+    flags=re.M,
+)
+
+
+def _ended_by_a_host_stall(stderr: str) -> bool:
+    return _STALL_FAULT.search(stderr) is not None
+
+
+def test_only_the_timing_rules_count_as_a_host_stall():
+    assert _ended_by_a_host_stall("dadhil: fault: encoder timeout: no valid ENC_POS for 26.3 ms")
+    assert _ended_by_a_host_stall("dadhil: fault: DRV2 FAULT (TIMEOUT)")
+    assert _ended_by_a_host_stall(
+        "dadhil: fault: DRV1 (ODrive node 1) axis error 0x800 (WATCHDOG_TIMER_EXPIRED)"
+    )
+    assert not _ended_by_a_host_stall("dadhil: fault: implausible encoder jump: 0.0583 rad")
+    assert not _ended_by_a_host_stall("dadhil: fault: tracking error 0.6 rad beyond ...")
+    assert not _ended_by_a_host_stall("dadhil: error: --duration: must be > 0")
 
 
 def test_the_scenario_template_is_a_scenario(tmp_path):

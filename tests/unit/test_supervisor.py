@@ -646,3 +646,31 @@ def test_the_running_hot_path_decides_as_the_general_path():
     assert sum(bool(o.frames) for o in hot) >= 3  # heartbeats among the cycles
     assert hot == general
     assert hot_state == general_state
+
+
+@pytest.mark.parametrize("late_periods", [5, 15])  # the hot path (on time), the general one
+def test_a_late_reading_may_have_moved_as_far_as_its_bus_time_allows(late_periods):
+    """The host stalled the encoder: its next frame is one counter step on, many
+    periods of bus time later, and the pendulum moved on meanwhile. The plausibility
+    bound is the speed limit over the bus time (realtime), not over one period."""
+    moved = 0.06  # rad: beyond one period's bound (20 rad/s x 1 ms + 0.02), within five's
+    step = quantize(SCENARIO.plant.initial_angle_rad + moved, SCENARIO.encoder.counts_per_rev)
+    for realtime in (True, False):
+        b = Bench(duration_s=10.0, encoder_timeout_periods=25, bus_time_is_plant_time=realtime)
+        b.to_running()
+        wall = 500.0
+        b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=wall)
+        b.t += late_periods * T
+        b.sup.on_encoder(b.t, b.rig.encoder(step), bus_time=wall + late_periods * T)
+        if realtime:
+            assert b.sup.phase is Phase.RUNNING, b.sup.safe
+        else:  # lockstep: the bus's clock is not the plant's, the counter says one period
+            assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_JUMP
+            assert "in 1 period(s)" in b.sup.safe.detail
+    # One period of bus time late is one period: the same move is a jump in realtime too.
+    b = Bench(duration_s=10.0, encoder_timeout_periods=25)
+    b.to_running()
+    b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=500.0)
+    b.t += T
+    b.sup.on_encoder(b.t, b.rig.encoder(step), bus_time=500.0 + T)
+    assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_JUMP

@@ -287,6 +287,12 @@ class Supervisor:
         # A frame this soon after the last (bus time) is neither a timeout nor a
         # counter wrap (see _frames_lost): the hot path needs no more checks.
         self._on_time_s = min(self.encoder_timeout_s, 8.0 * self.period)
+        # Periods per second of bus time, when the bus's clock is the plant's (realtime):
+        # how far the plant moved between two readings is bounded by their bus times
+        # too, not only by their counters (an encoder the host stalled sends its next
+        # frame one counter step on, many periods later). 0: lockstep, counters only.
+        self._bus_rate = 1.0 / self.period if options.bus_time_is_plant_time else 0.0
+        self._bus_periods = 0  # bus-time periods between the last two valid readings
         self._protocol = scenario.protocol
         self.rx = codec.receiver("CTRL", max_counter_jump=scenario.protocol.max_counter_jump)
         self._unpack_enc = self.rx.unpacker("ENC_POS")
@@ -579,6 +585,11 @@ class Supervisor:
         self._last_counter = counter
         self._counter_step = 1
         self.last_encoder_at = t
+        self._bus_periods = (
+            0
+            if last_bus is None or bus_time is None
+            else round((bus_time - last_bus) * self._bus_rate)
+        )
         self.last_encoder_bus = bus_time
         self._k_enc += 1
         out = self._control(t, counts, 0)
@@ -876,7 +887,10 @@ class Supervisor:
         self._k_run = k + 1
         # The rules look at what this cycle computed (its reading, innovation, u):
         # on a breach the disarm replaces the commands before anything is sent.
-        breach = self.sensor_check.cycle(counts, lost + 1, u, ctrl.innovation, r)
+        elapsed = lost + 1
+        if self._bus_periods > elapsed:  # a late reading: the plant had that long to move
+            elapsed = self._bus_periods
+        breach = self.sensor_check.cycle(counts, elapsed, u, ctrl.innovation, r)
         end = tref + period >= self._end_s
         if breach is None and not end and self._k_enc % self._hb_cycles:
             return _new(Output, (commands, (), cycle, ()))
@@ -896,6 +910,10 @@ class Supervisor:
         if self.first_encoder_at is None:
             self.first_encoder_at = t
         self.last_encoder_at = t
+        prev = self.last_encoder_bus
+        self._bus_periods = (
+            0 if prev is None or bus_time is None else round((bus_time - prev) * self._bus_rate)
+        )
         self.last_encoder_bus = bus_time
         self._k_enc += 1
 
