@@ -969,11 +969,14 @@ class _FrameSource:
             fd = int(bus.fileno())
         self._fd = fd
         self._fds = [fd] + ([wake_fd] if wake_fd >= 0 else [])
-        self._queue: queue.SimpleQueue[can.Message] | None = None
+        # queue.Queue, not SimpleQueue: CPython 3.11's SimpleQueue.get(timeout) waits
+        # forever when a signal handler runs past its deadline (a SIGTERM during a
+        # sub-millisecond wait hung a run; tools-free check in test_emulator_shell).
+        self._queue: queue.Queue[can.Message] | None = None
         self._pending: can.Message | None = None
         self._closed = False
         if fd < 0:
-            self._queue = queue.SimpleQueue()
+            self._queue = queue.Queue()
             self._thread = threading.Thread(target=self._reader, name="can-reader", daemon=True)
             self._thread.start()
 

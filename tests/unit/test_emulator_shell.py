@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 
 import can
@@ -149,3 +151,39 @@ def test_sigterm_stops_a_run_cleanly_and_the_old_handler_comes_back(tmp_path):
     summary = EmulatorSummary.from_dict(json.loads(out.read_text()))
     assert summary.stop_reason == "SIGTERM"
     assert summary.timing == "realtime" and summary.rig.plant_time_s < 30
+
+
+# Signals that interrupt the frame source's short waits, their handler outlasting the
+# wait (as the emulator's own SIGTERM handler can on a stalled host). In a child
+# process, so that a wait that never returns is a failed test, not a hung run.
+_SIGNALLED_WAITS = """
+import os, signal, threading, time
+import can
+from firmware_sim.emulator import _FrameSource
+
+source = _FrameSource(can.Bus(interface="virtual", channel="signalled"), -1)
+signal.signal(signal.SIGUSR1, lambda signum, frame: time.sleep(0.002))
+
+def signaller():
+    for _ in range(300):
+        time.sleep(0.003)
+        os.kill(os.getpid(), signal.SIGUSR1)
+
+threading.Thread(target=signaller, daemon=True).start()
+end, waits = time.monotonic() + 1.2, 0
+while time.monotonic() < end:
+    source.wait(0.0004)
+    waits += 1
+source.close()
+print(waits)
+"""
+
+
+def test_a_signal_during_a_short_wait_never_hangs_the_frame_source():
+    """CPython 3.11's SimpleQueue.get(timeout) waits forever when a signal handler
+    runs past its deadline: it hung a SIGTERM-stopped realtime run in CI."""
+    res = subprocess.run(
+        [sys.executable, "-c", _SIGNALLED_WAITS], capture_output=True, text=True, timeout=60
+    )
+    assert res.returncode == 0, res.stderr
+    assert int(res.stdout) > 100  # it did wait, many times
