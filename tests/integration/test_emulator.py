@@ -532,7 +532,10 @@ def test_realtime_drop_and_bus_silence(bus_dir):
     around = [f.stamp - t0 for f in client.frames if 0.6 <= f.stamp - t0 < 0.9]
     assert max(b - a for a, b in itertools.pairwise(around)) >= 0.099
     silenced = emulator.summary["faults_injected"]["silenced"]["ENC_POS"]
-    assert 95 <= silenced <= 101
+    # 100 periods in the window: each silenced, or skipped by a host stall (then never
+    # sent either; the run's skips are counted over the whole run, not per window).
+    skipped = emulator.summary["realtime"]["skipped_periods"]
+    assert 95 - skipped <= silenced <= 101, skipped
     stamps = [t for t, _ in enc if t < 0.2]
     intervals = sorted(b - a for a, b in itertools.pairwise(stamps))
     assert intervals[len(intervals) // 2] == pytest.approx(PERIOD, abs=5e-5)

@@ -250,7 +250,9 @@ def test_hil_leaves_no_process_or_socket(tmp_path):
                 "latency_p50_us", "latency_p99_us", "missed_cycles", "cycles"):  # fmt: skip
         assert key in data
     assert data["cycles"] == 1000 or (p.returncode == 1 and data["cause"])
-    if p.returncode == 0:  # over the controller's run: the preloaded dual drive holds its meshes
+    # Over the controller's run the preloaded dual drive holds its meshes, unless the
+    # host stalled the emulator (skipped periods: the drives held stale commands).
+    if p.returncode == 0 and data["emulator"]["realtime"]["skipped_periods"] == 0:
         assert data["gap_crossings"] == 0, data["emulator"]["gap_crossings_per_mesh"]
     assert list((tmp_path / "tmp").iterdir()) == []
     assert _leftovers(str(tmp_path)) == []

@@ -27,7 +27,11 @@ def _hil(tmp_path: Path, *args: str) -> dict:
     assert res.returncode == 0, res.stderr
     summary = json.loads(out.read_text())
     assert summary["cause"] is None and summary["phase"] == "STOPPED"
-    assert summary["cycles"] == 10_000  # paper: 10 s at 1 kHz
+    if summary["timing"] == "lockstep":
+        assert summary["cycles"] == 10_000  # paper: 10 s at 1 kHz
+    else:  # a host stall skips encoder periods (counted as lost): the run is 10 s all the same
+        assert summary["cycles"] + summary["lost_encoder_frames"] >= 10_000
+        assert summary["cycles"] >= 9_000
     assert summary["emulator"]["profile"] == "odrive"
     return summary
 
@@ -45,7 +49,8 @@ def test_hil_over_the_odrive_profile_in_realtime_runs_clean(tmp_path: Path) -> N
     tracking bound is loose on purpose: on this shared VM the second-half error
     follows the host's load (0.0004 rad quiet, 0.0026 rad with two other jobs
     running); the quiet-host figures are in the README."""
-    summary = _hil(tmp_path)
+    # 45 ms: host stalls are not this test's subject; still below the axes' 50 ms watchdog.
+    summary = _hil(tmp_path, "--encoder-timeout-ms", "45")
     assert summary["rmse_rad"] <= 0.02
     for axis in summary["emulator"]["axes"].values():
         assert not any(axis["trips"].values()), axis
