@@ -458,6 +458,9 @@ class Rig:
         self._pair_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
         self._drive_of = dict(zip(("DRV1_CMD", "DRV2_CMD"), self.drives, strict=False))
         self._tx = {name: codec.encoder(name, saturate=True) for name in EMULATOR_SENDS}
+        # The last frame of each message packed here, with the counter it took: a frame
+        # withdrawn before it went out gives its counter back (see withdraw).
+        self._last_packed: dict[str, tuple[Outgoing, int]] = {}
         self._tx_ids = {name: codec.frame_id(name) for name in EMULATOR_SENDS}
         sends: tuple[str, ...] = ("ENC_POS",) if odrive else EMULATOR_SENDS
         self._axis_names = [
@@ -879,8 +882,25 @@ class Rig:
             encoder.reset(frozen)
         elif self._frozen:
             self._frozen.pop(name, None)
+        counter = encoder.counter
         data = self._apply_frame_faults(name, encoder.pack(*values), s, self._outbox, name)
-        return None if data is None else self._emit(name, data)
+        frame = None if data is None else self._emit(name, data)
+        if frame is not None:
+            self._last_packed[name] = (frame, counter)
+        return frame
+
+    def withdraw(self, frames: list[Outgoing]) -> None:
+        """Frames emitted but never sent (the shell found their sample stale).
+
+        They are uncounted, and the latest frame of a message gives its alive
+        counter back: no receiver saw it, so the next frame steps by one.
+        """
+        for frame in reversed(frames):
+            self.sent[frame.name] -= 1
+            last = self._last_packed.get(frame.name)
+            if last is not None and last[0] is frame:
+                self._tx[frame.name].reset(last[1])
+                del self._last_packed[frame.name]
 
     def _emit(self, name: str, data: bytes) -> Outgoing | None:
         if self.plan.silent(self.scenario_time):
@@ -1286,7 +1306,15 @@ class Emulator:
             messages = self._messages(rig.boundary())
             while (now := monotonic()) < deadline:
                 pass
-            self._send_messages(messages)
+            if now - deadline >= period:
+                # The host stalled us between the sample and its send: the plant has
+                # moved on, and sent now the sample would carry a bus time a stall
+                # later than its state (a reading the controller could only call a
+                # jump). It is withdrawn, never sent: the period counts as skipped.
+                rig.withdraw([frame for frame, _ in messages])
+                self.skipped_periods += 1
+            else:
+                self._send_messages(messages)
             lag = now - deadline
             if len(lags) < _MAX_LAG_SAMPLES:
                 lags.append(lag)

@@ -488,3 +488,23 @@ def test_corrupt_pairs_fault_both_drives_with_protocol_at_the_fifth_period_in_lo
     assert summary.fault_trips == {"DRV1": {"PROTOCOL": 1}, "DRV2": {"PROTOCOL": 1}}
     assert summary.watchdog_trips["DRV1"] == WatchdogTrips(0, 0)  # FAULT before 50 ms
     assert summary.rejected["DRV1_CMD"].crc == 80
+
+
+def test_frames_withdrawn_before_their_send_give_their_counters_back():
+    """The realtime shell withdraws a period's frames that a host stall made stale:
+    they are not counted as sent, and the next ENC_POS takes the withdrawn counter
+    (no receiver saw it, so the controller sees a step of one, not a lost frame)."""
+    rig = Rig(scenario(), CODEC, lockstep=False)
+    counter = CODEC.counter_reader("ENC_POS")
+    enc_id = CODEC.frame_id("ENC_POS")
+    first = [f for f in rig.boundary() if f.frame_id == enc_id]
+    rig.advance_to(rig.n_sub)
+    stale = rig.boundary()
+    (stale_enc,) = [f for f in stale if f.frame_id == enc_id]
+    assert counter(stale_enc.data) == (counter(first[0].data) + 1) & 15
+    rig.withdraw(stale)
+    assert rig.sent["ENC_POS"] == 1
+    rig.advance_to(5 * rig.n_sub)  # the periods the stall took
+    (fresh,) = [f for f in rig.boundary() if f.frame_id == enc_id]
+    assert counter(fresh.data) == counter(stale_enc.data)
+    assert rig.sent["ENC_POS"] == 2
