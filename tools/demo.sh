@@ -2,7 +2,7 @@
 # Set up (if needed) and run the main job: the HIL demo. The firmware emulator runs as a
 # separate process on a private unixcan bus, the real-time controller drives it at 1 kHz
 # for the paper scenario, and both stop cleanly; the summary goes to out/hil.json.
-# (dadhil hil's encoder timeout defaults to 25 ms: this shared VM stalls processes for
+# (dadhil hil's encoder timeout defaults to 45 ms: this shared VM stalls processes for
 # several ms at times, see README; a rig run with dadhil run keeps 3 periods.)
 set -euo pipefail
 cd "$(dirname "$0")/.."

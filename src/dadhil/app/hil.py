@@ -40,13 +40,14 @@ from dadhil.node.supervisor import can_filters
 from dadhil.protocol.codec import Codec
 from firmware_sim.summary import EmulatorSummary
 
-HIL_ENCODER_TIMEOUT_MS = 25.0
+HIL_ENCODER_TIMEOUT_MS = 45.0
 """The encoder timeout of a realtime ``dadhil hil`` run unless one is given.
 
 ``dadhil hil`` plays a simulated rig on a general-purpose host, which stalls
-processes for 3-10 ms several times per 10 s (README): the rig default of 3
-periods would end such runs in SAFE although nothing is wrong with the rig.
-25 ms tolerates those stalls and stays below the drives' 50 ms command
+processes for 3-10 ms several times per 10 s, and on bad days for 25-30 ms
+(README): the rig default of 3 periods would end such runs in SAFE although
+nothing is wrong with the rig. 45 ms tolerates those stalls and stays below
+the drives' 50 ms command
 watchdog, so a controller that really stops still trips the drives second.
 ``dadhil run`` against a rig keeps 3 periods.
 """
