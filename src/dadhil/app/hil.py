@@ -47,8 +47,8 @@ HIL_ENCODER_TIMEOUT_MS = 45.0
 processes for 3-10 ms several times per 10 s, and on bad days for 25-30 ms
 (README): the rig default of 3 periods would end such runs in SAFE although
 nothing is wrong with the rig. 45 ms tolerates those stalls and stays below
-the drives' 50 ms command
-watchdog, so a controller that really stops still trips the drives second.
+the drives' 50 ms command watchdog, so a controller that really stops still
+trips the drives second.
 ``dadhil run`` against a rig keeps 3 periods.
 """
 
