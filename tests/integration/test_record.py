@@ -162,13 +162,59 @@ def test_rerun_of_a_bad_file_is_one_line_exit_2(
     assert message.lower() in lines[0].lower()
 
 
+def _rewrite_in_small_chunks(src: Path, dst: Path, *, chunk_size: int) -> None:
+    """``src`` written again by ``mcap.writer.Writer``: its attachments and metadata
+    first, then its messages in file order, in chunks of ``chunk_size`` bytes."""
+    from mcap.writer import Writer
+
+    with src.open("rb") as f_in, dst.open("wb") as f_out:
+        reader = make_reader(f_in)
+        writer = Writer(f_out, chunk_size=chunk_size)
+        header = reader.get_header()
+        writer.start(profile=header.profile, library=header.library)
+        for att in reader.iter_attachments():
+            writer.add_attachment(att.create_time, att.log_time, att.name, att.media_type, att.data)
+        for meta in reader.iter_metadata():
+            writer.add_metadata(meta.name, dict(meta.metadata))
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if schema is not None and schema.id not in schemas:
+                schemas[schema.id] = writer.register_schema(
+                    schema.name, schema.encoding, schema.data
+                )
+            if channel.id not in channels:
+                channels[channel.id] = writer.register_channel(
+                    channel.topic,
+                    channel.message_encoding,
+                    0 if schema is None else schemas[schema.id],
+                    dict(channel.metadata),
+                )
+            writer.add_message(
+                channels[channel.id],
+                message.log_time,
+                message.data,
+                message.publish_time,
+                message.sequence,
+            )
+        writer.finish()
+
+
 def test_rerun_of_a_cut_recording_says_what_it_read(
     recorded: tuple[Path, dict], tmp_path: Path
 ) -> None:
     """A recording cut short (a recorder killed, a copy interrupted) is re-run up to
-    its last complete chunk, and the user is told so in one line, not left to guess."""
+    its last complete chunk, and the user is told so in one line, not left to guess.
+
+    The recorder finishes a chunk every 50 ms of wall time, so how much of a lockstep
+    run one chunk holds depends on the host's speed (on a fast one, a single chunk
+    held every control cycle, and a cut kept none). The file is first written again
+    by the ``mcap`` package's own writer in chunks of 8 kB, in its recorded order,
+    so the cut at two thirds falls among the control cycles on any host."""
     mcap, summary = recorded
-    data = mcap.read_bytes()
+    rechunked = tmp_path / "rechunked.mcap"
+    _rewrite_in_small_chunks(mcap, rechunked, chunk_size=8192)
+    data = rechunked.read_bytes()
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[: len(data) * 2 // 3])
     out = tmp_path / "rerun.json"
