@@ -249,7 +249,10 @@ def test_hil_leaves_no_process_or_socket(tmp_path):
     for key in ("rmse_rad", "rmse_steady_rad", "settling_time_s", "recovery_time_s",
                 "latency_p50_us", "latency_p99_us", "missed_cycles", "cycles"):  # fmt: skip
         assert key in data
-    assert data["cycles"] == 1000 or (p.returncode == 1 and data["cause"])
+    # 1 s at 1 kHz: every period a cycle, or coasted (frames lost, or periods the emulator
+    # skipped in a host stall: realtime, the controller's time is the plant's).
+    periods = data["cycles"] + data["lost_encoder_frames"] + data["skipped_encoder_periods"]
+    assert periods >= 1000 or (p.returncode == 1 and data["cause"]), data
     # Over the controller's run the preloaded dual drive holds its meshes, unless the
     # host stalled the emulator (skipped periods: the drives held stale commands).
     if p.returncode == 0 and data["emulator"]["realtime"]["skipped_periods"] == 0:

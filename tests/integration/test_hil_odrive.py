@@ -29,8 +29,9 @@ def _hil(tmp_path: Path, *args: str) -> dict:
     assert summary["cause"] is None and summary["phase"] == "STOPPED"
     if summary["timing"] == "lockstep":
         assert summary["cycles"] == 10_000  # paper: 10 s at 1 kHz
-    else:  # a host stall skips encoder periods (counted as lost): the run is 10 s all the same
-        assert summary["cycles"] + summary["lost_encoder_frames"] >= 10_000
+    else:  # a host stall skips encoder periods (coasted and counted): the run is 10 s all the same
+        coasted = summary["lost_encoder_frames"] + summary["skipped_encoder_periods"]
+        assert summary["cycles"] + coasted >= 10_000
         assert summary["cycles"] >= 9_000
     assert summary["emulator"]["profile"] == "odrive"
     return summary

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from dadhil.config import load_scenario
@@ -632,16 +633,28 @@ def test_the_running_hot_path_decides_as_the_general_path():
             if k == 50:
                 data = corrupt(data)
             b.t += T
-            out = sup.on_frame(b.t, CODEC.frame_id("ENC_POS"), data, 1000.0 + k * T)
+            # From k = 120 the encoder skipped 2 periods (a stalled emulator: its counter
+            # steps by one); every 11th frame went out 0.4 periods late.
+            bus_time = 1000.0 + (k + (2 if k >= 120 else 0) + (0.4 if k % 11 == 0 else 0.0)) * T
+            out = sup.on_frame(b.t, CODEC.frame_id("ENC_POS"), data, bus_time)
             b.outputs.append(out)
             if sup.done:
                 break
-        state = (sup.phase, sup.lost_frames, sup.sequence_gaps, sup._k_run, sup._k_enc, sup.safe)
+        state = (
+            sup.phase,
+            sup.lost_frames,
+            sup.sequence_gaps,
+            sup.skipped_periods,
+            sup._k_run,
+            sup._k_enc,
+            sup.safe,
+        )
         return b.outputs[start:], state
 
     hot, hot_state = run(True)
     general, general_state = run(False)
-    assert hot_state[0] is Phase.STOPPED and hot_state[1] == 4  # or this test checks nothing
+    # or this test checks nothing:
+    assert hot_state[0] is Phase.STOPPED and hot_state[1:4] == (4, 3, 2)
     assert sum(o.cycle is not None for o in hot) > 250
     assert sum(bool(o.frames) for o in hot) >= 3  # heartbeats among the cycles
     assert hot == general
@@ -674,3 +687,66 @@ def test_a_late_reading_may_have_moved_as_far_as_its_bus_time_allows(late_period
     b.t += T
     b.sup.on_encoder(b.t, b.rig.encoder(step), bus_time=500.0 + T)
     assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_JUMP
+
+
+def _bus_run(bus_times, *, realtime: bool = True) -> list[int]:
+    """The cycles' k for ENC_POS frames, one counter step each, at ``bus_times``."""
+    b = Bench(duration_s=100.0, encoder_timeout_periods=45, bus_time_is_plant_time=realtime)
+    b.to_running()
+    ks = []
+    for i, bus_time in enumerate(bus_times):
+        b.t += T
+        counts = COUNTS0 + (i // 7) % 5 - 2  # it moves (a reading stuck is SAFE)
+        out = b.sup.on_encoder(b.t, b.rig.encoder(counts), bus_time=bus_time)
+        assert out.cycle is not None, b.sup.safe
+        ks.append(out.cycle.k)
+    return ks
+
+
+def test_periods_the_encoder_skipped_are_coasted_by_bus_time():
+    """A stalled emulator skips periods and sends its next frame one counter step on:
+    in realtime the bus's clock tells the plant moved 3 periods, and the controller's
+    time follows it (two coasted periods), not the counter. Lockstep: the counter."""
+    wall = 700.0
+    times = [wall, wall + T, wall + 4 * T, wall + 5 * T]
+    ks = _bus_run(times)
+    assert [k - ks[0] for k in ks] == [0, 1, 4, 5]
+    ks = _bus_run(times, realtime=False)
+    assert [k - ks[0] for k in ks] == [0, 1, 2, 3]
+    b = Bench(duration_s=100.0, encoder_timeout_periods=45)
+    b.to_running()
+    for bus_time in times:
+        b.t += T
+        b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=bus_time)
+    assert (b.sup.skipped_periods, b.sup.lost_frames, b.sup.sequence_gaps) == (2, 0, 0)
+
+
+def test_a_late_frame_within_its_period_is_no_skip_and_no_drift():
+    """A frame up to 0.9 periods late (bus time) is in its own period's slot, and the
+    frame after it, on time again, is the next period: the controller's time neither
+    jumps ahead nor falls behind."""
+    wall = 700.0
+    late = [0.0, 0.3, 0.0, 0.85, 0.0, 0.0, 0.6, 0.89, 0.1, 0.0]
+    ks = _bus_run([wall + (k + x) * T for k, x in enumerate(late)])
+    assert [k - ks[0] for k in ks] == list(range(len(late)))
+
+
+def test_the_controllers_time_is_the_plants_through_random_skips_and_lateness():
+    """An emulator on a host that steals its CPU: periods skipped at random (1 to 30 in
+    a row), every frame late by up to 0.9 periods. Each cycle's k is the plant's period."""
+    rng = np.random.default_rng(7)
+    plant_k, periods = [], 0
+    for _ in range(2000):
+        periods += 1 + (int(rng.integers(1, 31)) if rng.random() < 0.05 else 0)
+        plant_k.append(periods)
+    times = [300.0 + (k + rng.uniform(0.0, 0.9)) * T for k in plant_k]
+    ks = _bus_run(times)
+    assert [k - ks[0] for k in ks] == [k - plant_k[0] for k in plant_k]
+
+
+def test_a_sender_clock_500_ppm_slow_is_followed_without_false_skips():
+    """A real encoder's crystal against the host's clock: 500 ppm slow, over 5000 periods
+    (2.5 periods of drift), no period is taken as skipped; 500 ppm fast neither."""
+    for ppm in (500e-6, -500e-6):
+        ks = _bus_run([100.0 + k * T * (1 + ppm) for k in range(5000)])
+        assert ks[-1] - ks[0] == 4999, ppm

@@ -336,3 +336,22 @@ def test_a_rejected_drive_2_estimate_keeps_its_last_good_one() -> None:
     b.estimates(5, bytes.fromhex("0000c07f00000000"))
     out = b.estimates(3, odrive.encoder_estimates(b.turns[0], 0.0))
     assert out.cycle is not None and out.cycle.counts == quantize(THETA0, CPR)
+
+
+def test_a_period_the_axes_skipped_is_coasted_by_bus_time() -> None:
+    """Estimates carry no counter: in realtime the bus's clock alone tells that drive 1's
+    next estimate is two periods on (the emulated axes skipped one), and the controller's
+    time follows it; in lockstep it is the next cycle."""
+    for realtime, step in ((True, 2), (False, 1)):
+        b = MotorBench(duration_s=1.0, bus_time_is_plant_time=realtime)
+        b.to_running()
+        p1, p2 = b.turns
+        ks = []
+        for slot in (0, 1, 3):
+            b.t += T
+            b.estimates(5, odrive.encoder_estimates(p2, 0.0))
+            out = b.estimates(3, odrive.encoder_estimates(p1, 0.0), bus_time=50.0 + slot * T)
+            assert out.cycle is not None, b.sup.safe
+            ks.append(out.cycle.k)
+        assert [k - ks[0] for k in ks] == [0, 1, 1 + step], realtime
+        assert b.sup.skipped_periods == step - 1

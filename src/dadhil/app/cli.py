@@ -235,6 +235,8 @@ def _timing_table(summary: dict[str, Any]) -> Table:
             ("command jitter p99 [us]", "cmd_jitter_p99_us", "{:.0f}", ""),
         ]
     rows += [("lost encoder frames", "lost_encoder_frames", "{:d}", "")]
+    if not lockstep:
+        rows += [("skipped encoder periods", "skipped_encoder_periods", "{:d}", "")]
     for label, key, pattern, target in rows:
         if summary.get(key) is not None:
             goal = f"<= {TIMING_TARGETS[target]:g}" if target and rate_ok else ""

@@ -207,6 +207,9 @@ class LoopSummary:
     safe_cause: str | None  # the SafeCause's value
     lost_encoder_frames: int
     sequence_gaps: int
+    # RUNNING periods whose reading never came, by the bus's clock (realtime: the
+    # encoder skipped them, its counter stepping by one); coasted through.
+    skipped_encoder_periods: int
     rejected: dict[str, int]
     estop_sent: bool
     safe_entered_wall: float | None
@@ -506,6 +509,7 @@ class ControlLoop:
             safe_cause=None if sup.safe is None else sup.safe.cause.value,
             lost_encoder_frames=sup.lost_frames,
             sequence_gaps=sup.sequence_gaps,
+            skipped_encoder_periods=sup.skipped_periods,
             rejected=sup.rx.stats.by_reason(),
             estop_sent=sup.estop_sent,
             safe_entered_wall=self.safe_wall,

@@ -213,6 +213,12 @@ _new = tuple.__new__
 _WIRE_MODE = {mode: int(mode) for mode in DriveMode}
 
 BUSY_ENCODER_LIMIT_S = 0.05
+BUS_SLOT_SLACK = 0.1
+"""Realtime: a reading is in its period's slot until ``1 - BUS_SLOT_SLACK`` periods late
+by the bus's clock (see :meth:`Supervisor._bus_behind`); later, a period was skipped."""
+BUS_BASE_RISE = 1.0 / 1024
+"""Per cycle, the share of a later bus-time offset the slot base takes on (it drops to
+an earlier one at once): it follows a sender's clock drifting against the bus's."""
 
 
 def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str, Any]]:
@@ -293,6 +299,15 @@ class Supervisor:
         # frame one counter step on, many periods later). 0: lockstep, counters only.
         self._bus_rate = 1.0 / self.period if options.bus_time_is_plant_time else 0.0
         self._bus_periods = 0  # bus-time periods between the last two valid readings
+        # Realtime, RUNNING: the bus time of a cycle's reading less the cycle's own time
+        # (k periods), at its lowest (a time-triggered sender is late, never early). A
+        # reading a whole period past its slot follows periods in which the encoder
+        # sent nothing, its counter stepping by one (the emulator on a host that
+        # stalled it skips periods): they are coasted through, so that the controller's
+        # time stays the plant's. _bus_late: the bus time from which the next reading
+        # is past its slot (the hot path's one test). See docs/design.md §3.10.
+        self._bus_base: float | None = None
+        self._bus_late = math.inf
         self._protocol = scenario.protocol
         self.rx = codec.receiver("CTRL", max_counter_jump=scenario.protocol.max_counter_jump)
         self._unpack_enc = self.rx.unpacker("ENC_POS")
@@ -357,6 +372,7 @@ class Supervisor:
         self.drive_seen = [False, False]
         self.lost_frames = 0
         self.sequence_gaps = 0
+        self.skipped_periods = 0  # RUNNING periods with no reading by the bus's clock
         self.estop_sent = False
         self.started_at: float | None = None
         self.first_encoder_at: float | None = None
@@ -576,7 +592,7 @@ class Supervisor:
             or (
                 bus_time is not None
                 and last_bus is not None
-                and bus_time - last_bus > self._on_time_s
+                and (bus_time - last_bus > self._on_time_s or bus_time >= self._bus_late)
             )
         ):
             p = self._begin()
@@ -709,7 +725,10 @@ class Supervisor:
         if self._dual_estimates and self._est2 is None:
             counts = None  # no reading of drive 2 yet (INIT): nothing to average
         k = self._k_run
-        out = self._cycle(t, counts, 0)
+        skipped = self._bus_behind(bus_time) if ph is _RUNNING else 0
+        if skipped > 0:  # no counter here: the bus's clock alone tells a skipped period
+            self.skipped_periods += skipped
+        out = self._cycle(t, counts, max(0, skipped))
         if ph is _RUNNING:  # this was a control cycle: its witness
             self.load_witness.append((k, self._witness))
             self._witness = NO_READING
@@ -885,6 +904,16 @@ class Supervisor:
             ),
         )
         self._k_run = k + 1
+        bus = self.last_encoder_bus
+        if self._bus_rate and bus is not None:
+            offset = bus - tref
+            base = self._bus_base
+            if base is None or offset < base:
+                base = offset
+            else:
+                base += (offset - base) * BUS_BASE_RISE
+            self._bus_base = base
+            self._bus_late = base + (k + 2 - BUS_SLOT_SLACK) * period
         # The rules look at what this cycle computed (its reading, innovation, u):
         # on a breach the disarm replaces the commands before anything is sent.
         elapsed = lost + 1
@@ -918,13 +947,17 @@ class Supervisor:
         self._k_enc += 1
 
     def _frames_lost(self, data: bytes | bytearray, bus_time: float | None) -> int:
-        """ENC_POS frames lost before this one (its CRC checked).
+        """The periods to coast through before this ENC_POS (its CRC checked).
 
-        The alive counter tells the loss modulo 16; when the bus's timestamps
-        follow the plant's clock (realtime), the bus time since the last valid
-        frame tells how many times 16 more went missing (a receiver's queue
-        that overflowed during a host stall). Lockstep has no such clock: the
-        counter alone decides there.
+        The alive counter tells the frames lost modulo 16; when the bus's
+        timestamps follow the plant's clock (realtime), the bus time since the
+        last valid frame tells how many times 16 more went missing (a
+        receiver's queue that overflowed during a host stall). In RUNNING the
+        bus time of the reading's slot (:meth:`_bus_behind`) also tells the
+        periods the encoder skipped, sending nothing (its counter stepped by
+        one): those are coasted through too, and counted in
+        :attr:`skipped_periods`. Lockstep has no such clock: the counter alone
+        decides there.
         """
         counter = self._enc_counter(data)
         last = self._last_counter
@@ -933,16 +966,37 @@ class Supervisor:
             self._counter_step = 0
             return 0
         self._counter_step = (counter - last) % 16
-        lost = max(0, self._counter_step - 1)
+        told = lost = max(0, self._counter_step - 1)
         prev = self.last_encoder_bus
         if self.options.bus_time_is_plant_time and bus_time is not None and prev is not None:
             periods = round((bus_time - prev) / self.period)
             if periods - 1 >= lost + 8:  # about 16 more: the counter wrapped
                 lost += 16 * round((periods - 1 - lost) / 16)
+        total = lost
+        if self.phase is _RUNNING and self._bus_base is not None and bus_time is not None:
+            # The slot says how many periods passed; the counter how many frames of
+            # them were lost (modulo 16): the wraps read into the gap above may not
+            # exceed the slot's count, and the rest the encoder skipped.
+            total = max(told, self._bus_behind(bus_time))
+            lost = told + 16 * min((lost - told) // 16, (total - told) // 16)
+            self.skipped_periods += total - lost
         if lost:
             self.sequence_gaps += 1
             self.lost_frames += lost
-        return lost
+        return total
+
+    def _bus_behind(self, bus_time: float | None) -> int:
+        """Periods between the next cycle's slot and this reading's, by the bus's clock.
+
+        Realtime and RUNNING only (0 otherwise): the reading's bus time, less the
+        slot base (the earliest offset of a reading from its cycle's time), in
+        whole periods, a reading up to ``1 - BUS_SLOT_SLACK`` periods late counted
+        in its own slot. Negative when the controller is ahead of the bus.
+        """
+        base = self._bus_base
+        if base is None or bus_time is None:
+            return 0
+        return math.floor((bus_time - base) * self._bus_rate + BUS_SLOT_SLACK) - self._k_run
 
     # ----------------------------------------------------------------- writing
 
