@@ -353,3 +353,25 @@ def test_kill_9_of_the_controller_leaves_a_complete_recording(tmp_path: Path) ->
         summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()
     }
     assert counts[CONTROLLER_TOPIC] > 500
+
+
+@pytest.mark.parametrize(("args", "expected"), [((), True), (("--adapter", "slcan"), False)])
+def test_a_realtime_hil_tells_the_emulators_skipped_periods_by_bus_time(
+    tmp_path: Path, args: tuple[str, ...], expected: bool
+) -> None:
+    """In realtime ``dadhil hil`` knows its encoder is the emulator, whose frames carry its
+    send times on the private bus: the recorded supervisor options say it places the
+    readings by bus time. Behind the slcan adapter the host stamps them: it does not."""
+    mcap, out = tmp_path / "rt.mcap", tmp_path / "rt.json"
+    res = dadhil(
+        "hil", "--quiet", "--duration", "0.5", "--encoder-timeout-ms", "45",
+        "--record", str(mcap), "--json", str(out), *args,
+    )  # fmt: skip
+    assert res.returncode in (0, 1), res.stderr  # 1: a host stall beyond the watchdog
+    with mcap.open("rb") as f:
+        meta = {m.name: m.metadata for m in make_reader(f).iter_metadata()}
+    options = json.loads(meta["dadhil.supervisor"]["options"])
+    assert options["bus_time_is_plant_time"] is True
+    assert options["encoder_may_skip"] is expected
+    summary = json.loads(out.read_text())
+    assert summary["skipped_encoder_periods"] >= 0

@@ -613,7 +613,7 @@ def test_the_running_hot_path_decides_as_the_general_path():
     plain cycles, lost frames, a corrupted frame, a heartbeat, the end of the run."""
 
     def run(hot: bool) -> tuple[list[Output], tuple]:
-        b = Bench(duration_s=0.3)
+        b = Bench(duration_s=0.3, encoder_may_skip=True)
         sup = b.sup
         if not hot:
 
@@ -689,9 +689,15 @@ def test_a_late_reading_may_have_moved_as_far_as_its_bus_time_allows(late_period
     assert b.sup.safe is not None and b.sup.safe.cause is SafeCause.ENCODER_JUMP
 
 
-def _bus_run(bus_times, *, realtime: bool = True) -> list[int]:
-    """The cycles' k for ENC_POS frames, one counter step each, at ``bus_times``."""
-    b = Bench(duration_s=100.0, encoder_timeout_periods=45, bus_time_is_plant_time=realtime)
+def _bus_run(bus_times, *, realtime: bool = True, skips: bool = True) -> list[int]:
+    """The cycles' k for ENC_POS frames, one counter step each, at ``bus_times`` (an
+    encoder that may skip periods: the emulator's ``encoder_may_skip``)."""
+    b = Bench(
+        duration_s=100.0,
+        encoder_timeout_periods=45,
+        bus_time_is_plant_time=realtime,
+        encoder_may_skip=skips,
+    )
     b.to_running()
     ks = []
     for i, bus_time in enumerate(bus_times):
@@ -713,7 +719,11 @@ def test_periods_the_encoder_skipped_are_coasted_by_bus_time():
     assert [k - ks[0] for k in ks] == [0, 1, 4, 5]
     ks = _bus_run(times, realtime=False)
     assert [k - ks[0] for k in ks] == [0, 1, 2, 3]
-    b = Bench(duration_s=100.0, encoder_timeout_periods=45)
+    # A real encoder never skips: its frames' stamps (a USB adapter's, taken by the
+    # host when it reads them) say nothing of skipped periods; the counter decides.
+    ks = _bus_run(times, skips=False)
+    assert [k - ks[0] for k in ks] == [0, 1, 2, 3]
+    b = Bench(duration_s=100.0, encoder_timeout_periods=45, encoder_may_skip=True)
     b.to_running()
     for bus_time in times:
         b.t += T
@@ -722,24 +732,25 @@ def test_periods_the_encoder_skipped_are_coasted_by_bus_time():
 
 
 def test_a_late_frame_within_its_period_is_no_skip_and_no_drift():
-    """A frame up to 0.9 periods late (bus time) is in its own period's slot, and the
+    """A frame up to 0.98 periods late (bus time) is in its own period's slot, and the
     frame after it, on time again, is the next period: the controller's time neither
     jumps ahead nor falls behind."""
     wall = 700.0
-    late = [0.0, 0.3, 0.0, 0.85, 0.0, 0.0, 0.6, 0.89, 0.1, 0.0]
+    late = [0.0, 0.3, 0.0, 0.85, 0.0, 0.0, 0.6, 0.97, 0.1, 0.0]
     ks = _bus_run([wall + (k + x) * T for k, x in enumerate(late)])
     assert [k - ks[0] for k in ks] == list(range(len(late)))
 
 
 def test_the_controllers_time_is_the_plants_through_random_skips_and_lateness():
     """An emulator on a host that steals its CPU: periods skipped at random (1 to 30 in
-    a row), every frame late by up to 0.9 periods. Each cycle's k is the plant's period."""
+    a row), every frame late by up to 0.95 periods (it withdraws a frame a whole period
+    late). Each cycle's k is the plant's period."""
     rng = np.random.default_rng(7)
     plant_k, periods = [], 0
     for _ in range(2000):
         periods += 1 + (int(rng.integers(1, 31)) if rng.random() < 0.05 else 0)
         plant_k.append(periods)
-    times = [300.0 + (k + rng.uniform(0.0, 0.9)) * T for k in plant_k]
+    times = [300.0 + (k + rng.uniform(0.0, 0.95)) * T for k in plant_k]
     ks = _bus_run(times)
     assert [k - ks[0] for k in ks] == [k - plant_k[0] for k in plant_k]
 
@@ -750,3 +761,20 @@ def test_a_sender_clock_500_ppm_slow_is_followed_without_false_skips():
     for ppm in (500e-6, -500e-6):
         ks = _bus_run([100.0 + k * T * (1 + ppm) for k in range(5000)])
         assert ks[-1] - ks[0] == 4999, ppm
+
+
+def test_only_the_emulator_in_realtime_has_its_readings_placed_by_bus_time():
+    """``dadhil hil`` (and ``dadhil run --encoder-skips``) in realtime: the emulator may
+    skip periods; lockstep, or a real encoder (the default of ``dadhil run``): never."""
+    from dadhil.node.loop import LoopOptions
+
+    def may_skip(timing: str, asked: bool) -> bool:
+        scenario = SCENARIO.with_emulator(timing=timing)
+        options = LoopOptions.for_run(
+            scenario, duration_s=1.0, encoder_timeout_ms=None, encoder_may_skip=asked
+        )
+        return options.supervisor.encoder_may_skip
+
+    assert may_skip("realtime", True)
+    assert not may_skip("lockstep", True)
+    assert not may_skip("realtime", False)

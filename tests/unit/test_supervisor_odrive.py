@@ -343,7 +343,7 @@ def test_a_period_the_axes_skipped_is_coasted_by_bus_time() -> None:
     next estimate is two periods on (the emulated axes skipped one), and the controller's
     time follows it; in lockstep it is the next cycle."""
     for realtime, step in ((True, 2), (False, 1)):
-        b = MotorBench(duration_s=1.0, bus_time_is_plant_time=realtime)
+        b = MotorBench(duration_s=1.0, bus_time_is_plant_time=realtime, encoder_may_skip=True)
         b.to_running()
         p1, p2 = b.turns
         ks = []

@@ -315,6 +315,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         encoder_timeout_ms=args.encoder_timeout_ms,
         rt_priority=args.rt_priority,
         cpu=args.cpu,
+        encoder_may_skip=args.encoder_skips,
     )
     from dadhil.node.supervisor import can_filters
     from dadhil.protocol.codec import Codec
@@ -564,6 +565,15 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         p.add_argument(
             "--quiet", action="store_true", help="no live view (dadhil monitor), no tables"
         )
+        if name == "run":
+            p.add_argument(
+                "--encoder-skips",
+                action="store_true",
+                help="the encoder is dadhil's emulator (python -m firmware_sim, realtime), "
+                "which skips periods when the host stalls it: tell them by its frames' bus "
+                "times and coast through them (dadhil hil does this itself); never with a "
+                "real encoder",
+            )
         if name == "hil":
             p.add_argument(
                 "--fault", action="append", metavar="KIND:key=value,...",

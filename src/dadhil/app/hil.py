@@ -299,6 +299,9 @@ def run_hil(opts: HilOptions) -> HilResult:
         # The emulator is ours: wait as long as its start takes (seconds of imports
         # on a slow host), but stop at once if it exits (peer_alive below).
         start_timeout_s=120.0,
+        # It skips periods when the host stalls it, and on unixcan its frames carry its
+        # send times; python-can's slcan stamps them when it reads them (no slots).
+        encoder_may_skip=opts.adapter is None,
     )
     remove_stale_workdirs()
     work = Path(tempfile.mkdtemp(prefix=f"dadhil-hil-{os.getpid()}-"))  # 0700

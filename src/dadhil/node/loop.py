@@ -78,8 +78,13 @@ class LoopOptions:
         rt_priority: int = 0,
         cpu: int | None = None,
         start_timeout_s: float = 10.0,
+        encoder_may_skip: bool = False,
     ) -> LoopOptions:
-        """Options of a command-line run: the scenario's duration unless one is given."""
+        """Options of a command-line run: the scenario's duration unless one is given.
+
+        ``encoder_may_skip``: the encoder is our emulator, its frames stamped with its
+        send times (unixcan), so its skipped periods are told by bus time (realtime).
+        """
         lockstep = scenario.emulator.timing == "lockstep"
         return cls(
             SupervisorOptions(
@@ -94,6 +99,7 @@ class LoopOptions:
                     encoder_timeout_ms, scenario.period_s, scenario.emulator.timing
                 ),
                 bus_time_is_plant_time=scenario.emulator.timing == "realtime",
+                encoder_may_skip=encoder_may_skip and scenario.emulator.timing == "realtime",
             ),
             rt_priority=rt_priority,
             cpu=cpu,

@@ -169,6 +169,11 @@ class SupervisorOptions:
     heartbeat_period_s: float = 0.1
     stop_cycles: int = 3  # DISABLE cycles of STOPPING
     bus_time_is_plant_time: bool = True  # realtime: frames' bus times follow the plant's clock
+    # The encoder may skip periods, its counter stepping by one, and its frames carry
+    # its own send times (our emulator on unixcan, on a host that stalls it): RUNNING
+    # readings are then placed in their periods by bus time (docs/design.md §3.10).
+    # Never for a real encoder: a USB adapter's host-side stamps jitter by periods.
+    encoder_may_skip: bool = False
 
 
 class PhaseChange(NamedTuple):
@@ -213,9 +218,11 @@ _new = tuple.__new__
 _WIRE_MODE = {mode: int(mode) for mode in DriveMode}
 
 BUSY_ENCODER_LIMIT_S = 0.05
-BUS_SLOT_SLACK = 0.1
-"""Realtime: a reading is in its period's slot until ``1 - BUS_SLOT_SLACK`` periods late
-by the bus's clock (see :meth:`Supervisor._bus_behind`); later, a period was skipped."""
+BUS_SLOT_SLACK = 0.02
+"""A reading is in its period's slot until ``1 - BUS_SLOT_SLACK`` periods late by the
+bus's clock (see :meth:`Supervisor._bus_behind`); later, a period was skipped. The
+emulator never sends a frame a whole period late (it withdraws it): the slack only
+absorbs the jitter of its send stamps against the earliest one."""
 BUS_BASE_RISE = 1.0 / 1024
 """Per cycle, the share of a later bus-time offset the slot base takes on (it drops to
 an earlier one at once): it follows a sender's clock drifting against the bus's."""
@@ -299,13 +306,14 @@ class Supervisor:
         # frame one counter step on, many periods later). 0: lockstep, counters only.
         self._bus_rate = 1.0 / self.period if options.bus_time_is_plant_time else 0.0
         self._bus_periods = 0  # bus-time periods between the last two valid readings
-        # Realtime, RUNNING: the bus time of a cycle's reading less the cycle's own time
+        # encoder_may_skip, RUNNING: the bus time of a cycle's reading less its own time
         # (k periods), at its lowest (a time-triggered sender is late, never early). A
         # reading a whole period past its slot follows periods in which the encoder
         # sent nothing, its counter stepping by one (the emulator on a host that
         # stalled it skips periods): they are coasted through, so that the controller's
         # time stays the plant's. _bus_late: the bus time from which the next reading
         # is past its slot (the hot path's one test). See docs/design.md §3.10.
+        self._slots = options.encoder_may_skip and options.bus_time_is_plant_time
         self._bus_base: float | None = None
         self._bus_late = math.inf
         self._protocol = scenario.protocol
@@ -905,7 +913,7 @@ class Supervisor:
         )
         self._k_run = k + 1
         bus = self.last_encoder_bus
-        if self._bus_rate and bus is not None:
+        if self._slots and bus is not None:
             offset = bus - tref
             base = self._bus_base
             if base is None or offset < base:
