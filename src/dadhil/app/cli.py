@@ -48,6 +48,7 @@ from dadhil.bus.shell import (
     bus_kwargs,
     number,
     open_bus,
+    remember_interrupts,
 )
 from dadhil.config import (
     ANGLE_SOURCES,
@@ -632,7 +633,14 @@ def _configure_logging(*, quiet: bool) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args_list = list(sys.argv[1:] if argv is None else argv)
+    restore = remember_interrupts()  # a Ctrl-C while the command starts is never lost
+    try:
+        return _main(list(sys.argv[1:] if argv is None else argv))
+    finally:
+        restore()
+
+
+def _main(args_list: list[str]) -> int:
     if args_list[:1] == ["emulate"]:  # its options are the emulator's own: hand them over whole
         from firmware_sim.__main__ import main as emulator_main
 

@@ -7,7 +7,8 @@
   ``python -m can.logger`` takes them);
 * :func:`add_host_arguments` / :func:`apply_realtime`: ``--rt-priority N``
   (SCHED_FIFO) and ``--cpu N`` (affinity), applied where permitted;
-* :func:`install_stop_handlers`: SIGINT and SIGTERM turned into one call;
+* :func:`install_stop_handlers`: SIGINT and SIGTERM turned into one call, and
+  :func:`remember_interrupts`: a Ctrl-C during the start is never lost;
 * :func:`die_with_parent`, :func:`lower_timer_slack`: the two ``prctl`` calls;
 * :class:`OneLineParser`: argparse whose usage errors are one line, exit 2.
 
@@ -191,10 +192,41 @@ def apply_realtime(priority: int, cpu: int | None) -> list[str]:
     return warnings
 
 
+_interrupted: list[str] = []  # SIGINTs that came before a loop's handlers (remember_interrupts)
+
+
+def remember_interrupts() -> Callable[[], None]:
+    """From now on SIGINT raises KeyboardInterrupt, as Python's own handler does, and
+    is remembered: the next :func:`install_stop_handlers` passes it on at once.
+    Returns a function restoring the old handler (and forgetting).
+
+    CPython reports an exception raised in a finalizer (a ``__del__``, a weakref
+    callback, run by the garbage collector at any moment of a start) as unraisable
+    and goes on: a Ctrl-C whose handler ran there would be lost, and the run would
+    start and go on as if none had come. Main thread only (nothing elsewhere).
+    """
+
+    def handler(_signum: int, _frame: Any) -> None:
+        _interrupted.append("SIGINT")
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = signal.signal(signal.SIGINT, handler)
+
+    def restore() -> None:
+        _interrupted.clear()
+        signal.signal(signal.SIGINT, signal.default_int_handler if previous is None else previous)
+
+    return restore
+
+
 def install_stop_handlers(on_stop: Callable[[str], None]) -> Callable[[], None]:
     """SIGINT and SIGTERM call ``on_stop(signal_name)``; returns a function restoring the old ones.
 
-    Outside the main thread (where Python allows no handlers) it installs nothing.
+    A SIGINT remembered since :func:`remember_interrupts` (one whose
+    KeyboardInterrupt got lost) calls ``on_stop`` at once. Outside the main
+    thread (where Python allows no handlers) it installs nothing.
     """
     previous: dict[signal.Signals, Any] = {}
 
@@ -204,6 +236,9 @@ def install_stop_handlers(on_stop: Callable[[str], None]) -> Callable[[], None]:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             previous[sig] = signal.signal(sig, handler)
+        if _interrupted:
+            _interrupted.clear()
+            on_stop("SIGINT")
 
     def restore() -> None:
         for sig, old in previous.items():
