@@ -35,6 +35,8 @@ def _hil(tmp_path: Path, *args: str) -> dict:
         # Most periods had their reading (14 % steal skipped 1,436 of 10,000 periods once).
         assert summary["cycles"] >= 7_000
     assert summary["emulator"]["profile"] == "odrive"
+    assert summary["profile"] == "odrive"  # the controller's side says so too
+    assert summary["bus"].startswith("unixcan channel hil ")
     return summary
 
 

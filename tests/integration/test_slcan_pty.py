@@ -269,6 +269,7 @@ def test_dadhil_hil_with_the_controller_behind_an_emulated_slcan_adapter(
     summary = json.loads(out.read_text())
     assert summary["cause"] is None and summary["phase"] == "STOPPED"
     assert summary["cycles"] == 1000
+    assert summary["profile"] == profile and summary["bus"] == "slcanBus"
     emulator = summary["emulator"]
     if profile == "odrive":  # every Set_Input_Torque came through, none refused
         for axis in emulator["axes"].values():

@@ -188,6 +188,7 @@ def test_lockstep_controller_run_on_vcan0_is_clean(vm_run: Run) -> None:
     assert vm_run.rc("run") == 0, vm_run.diagnostics()
     assert summary["cause"] is None, summary["cause"]
     assert summary["cycles"] == round(DURATION_S * RATE_HZ)
+    assert summary["bus"] == "socketcan channel 'vcan0'" and summary["profile"] == "dadhil"
     assert summary["lost_encoder_frames"] == 0
     assert summary["sequence_gaps"] == 0
     assert summary["missed_cycles"] == 0

@@ -227,6 +227,8 @@ class LoopSummary:
     # Whose angle the metrics are of: "ENC_POS" (the load encoder), or "reading" (the
     # controller's own, a motor-side one when no load encoder was on the bus).
     tracking_of: str = "ENC_POS"
+    profile: str = "dadhil"  # [drive] profile: the drives' protocol (dadhil, odrive)
+    bus: str = ""  # python-can's channel_info of the bus the controller ran on
 
     def to_dict(self) -> dict[str, Any]:
         skip = ("metrics", "timing", "recording")
@@ -525,6 +527,8 @@ class ControlLoop:
             recording=recording,
             angle_source=sup.angle_source,
             tracking_of=tracking_of,
+            profile=sup.profile,
+            bus=bus_description(self.bus),
         )
 
     def _tracking(self, k: np.ndarray, counts: np.ndarray) -> dict[str, Any]:
@@ -563,6 +567,13 @@ class ControlLoop:
             cmd_jitter_p99_us=percentile(np.abs(cmd_iv - per_us), 99),
             duration_s=duration_s,
         )
+
+
+def bus_description(bus: can.BusABC) -> str:
+    """python-can's ``channel_info`` of ``bus``, or its class where it says only "unknown"
+    (python-can's slcan interface, for one)."""
+    info = str(getattr(bus, "channel_info", "") or "")
+    return info if info and info != "unknown" else type(bus).__name__
 
 
 def run_controller(
