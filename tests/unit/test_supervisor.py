@@ -778,3 +778,21 @@ def test_only_the_emulator_in_realtime_has_its_readings_placed_by_bus_time():
     assert may_skip("realtime", True)
     assert not may_skip("lockstep", True)
     assert not may_skip("realtime", False)
+
+
+def test_a_long_skip_is_periods_skipped_not_a_counter_wrap():
+    """The emulator skipped 12 periods (counter step 1, 13 periods of bus time): the slots
+    say 12 coasted periods; the counter-wrap reading of such a gap (16 frames lost, a
+    receive queue that overflowed) is kept for an encoder that never skips."""
+    for may_skip, step, lost, skipped in ((True, 13, 0, 12), (False, 17, 16, 0)):
+        b = Bench(duration_s=100.0, encoder_timeout_periods=45, encoder_may_skip=may_skip)
+        b.to_running()
+        wall = 900.0
+        ks = []
+        for slot in (0, 1, 14):
+            b.t += T
+            out = b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=wall + slot * T)
+            assert out.cycle is not None, b.sup.safe
+            ks.append(out.cycle.k)
+        assert ks[2] - ks[1] == step, may_skip
+        assert (b.sup.lost_frames, b.sup.skipped_periods) == (lost, skipped), may_skip
