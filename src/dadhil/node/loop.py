@@ -572,7 +572,7 @@ class ControlLoop:
 def bus_description(bus: can.BusABC) -> str:
     """python-can's ``channel_info`` of ``bus``, or its class where it says only "unknown"
     (python-can's slcan interface, for one)."""
-    info = str(getattr(bus, "channel_info", "") or "")
+    info = bus.channel_info
     return info if info and info != "unknown" else type(bus).__name__
 
 

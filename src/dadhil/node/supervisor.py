@@ -996,10 +996,11 @@ class Supervisor:
     def _bus_behind(self, bus_time: float | None) -> int:
         """Periods between the next cycle's slot and this reading's, by the bus's clock.
 
-        Realtime and RUNNING only (0 otherwise): the reading's bus time, less the
-        slot base (the earliest offset of a reading from its cycle's time), in
-        whole periods, a reading up to ``1 - BUS_SLOT_SLACK`` periods late counted
-        in its own slot. Negative when the controller is ahead of the bus.
+        The reading's bus time, less the slot base (the earliest offset of a
+        reading from its cycle's time), in whole periods, a reading up to
+        ``1 - BUS_SLOT_SLACK`` periods late counted in its own slot; negative when
+        the controller is ahead of the bus. 0 before the first cycle that set the
+        base (``encoder_may_skip`` only); the callers ask in RUNNING only.
         """
         base = self._bus_base
         if base is None or bus_time is None:
