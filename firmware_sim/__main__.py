@@ -102,6 +102,12 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     run.add_argument("--scenario", default="paper", help="packaged scenario name or TOML file")
     run.add_argument("--dbc", help="CAN database (default: the packaged dadhil.dbc)")
     run.add_argument(
+        "--rate",
+        type=number(0, lo_open=True),
+        metavar="HZ",
+        help="encoder rate = the controller's loop rate, Hz (default: the scenario's)",
+    )
+    run.add_argument(
         "--timing",
         choices=("realtime", "lockstep"),
         help="wall clock, or one period per received command pair (default: the scenario's)",
@@ -195,7 +201,7 @@ def _configure_logging(level: str) -> None:
 
 
 def _scenario(args: argparse.Namespace, codec: Codec) -> Scenario:
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario).with_rate_option(args.rate)
     faults = plan_faults(scenario, args.fault, codec.messages)
     emulator = scenario.emulator
     if args.timing is not None:

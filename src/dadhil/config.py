@@ -425,6 +425,15 @@ class Scenario:
         _check_consistency(scenario)
         return scenario
 
+    def with_rate_option(self, rate_hz: float | None) -> Scenario:
+        """:meth:`with_loop` for a command line's ``--rate HZ``: the error names the option."""
+        try:
+            return self.with_loop(rate_hz=rate_hz)
+        except ConfigError as exc:
+            if exc.key == "loop.rate_hz":
+                raise exc.as_option("--rate") from None
+            raise ConfigError(f"--rate {rate_hz:g}: {exc}") from None
+
     def with_drive(self, **changes: Any) -> Scenario:
         """A copy with ``[drive]`` fields replaced (validated like a file)."""
         merged = {**_as_table(self.drive), **changes}

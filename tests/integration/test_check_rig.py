@@ -4,7 +4,8 @@ Each test starts its own emulator on its own channel and base directory; the
 jog's judgements are medians of several steps, so host stalls (3-80 ms on the
 shared VM) move them little. The ``odrive`` tests run the emulator's ODrive axes
 (``--profile odrive``) released by the check's RUNNING heartbeat, as
-``dadhil hil --profile odrive`` does.
+``dadhil hil --profile odrive`` does. Emulator and check run at the rate this host
+holds (``rt``, tests/conftest.py): the jog's judgements do not depend on it.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -35,12 +37,12 @@ def base() -> Iterator[str]:
     shutil.rmtree(path, ignore_errors=True)
 
 
-def _emulator(base: str, channel: str, *extra: str) -> subprocess.Popen[str]:
+def _emulator(rt: Any, base: str, channel: str, *extra: str) -> subprocess.Popen[str]:
     env = {**os.environ, "DADHIL_UNIXCAN_DIR": base}
     cmd = [sys.executable, "-m", "firmware_sim", "-i", "unixcan", "-c", channel]
-    cmd += ["--log-level", "WARNING", *extra]
+    cmd += ["--log-level", "WARNING", *rt.rate_args, *extra]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 20
+    deadline = time.monotonic() + rt.timeout(20)
     while not (Path(base) / channel).exists():  # its socket is up
         assert proc.poll() is None, proc.communicate()
         assert time.monotonic() < deadline, "emulator did not come up"
@@ -60,7 +62,7 @@ def _emulator(base: str, channel: str, *extra: str) -> subprocess.Popen[str]:
         want = {codec.frame_id(n) for n in ("ENC_POS", "DRV1_STATUS", "DRV2_STATUS")}
     heard: set[int] = set()
     with can.Bus(interface="unixcan", channel=channel, base_dir=base) as bus:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + rt.timeout(60)
         while heard != want:
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, f"the emulator is silent (heard {heard})"
@@ -71,12 +73,15 @@ def _emulator(base: str, channel: str, *extra: str) -> subprocess.Popen[str]:
     return proc
 
 
-def _check(base: str, channel: str, *args: str, json_out: Path | None = None):
+def _check(base: str, channel: str, *args: str, json_out: Path | None = None, rt: Any = None):
     env = {**os.environ, "DADHIL_UNIXCAN_DIR": base}
     cmd = [sys.executable, "-m", "dadhil.app.check", "-i", "unixcan", "-c", channel, *args]
+    if rt is not None:
+        cmd += rt.rate_args
     if json_out is not None:
         cmd += ["--json", str(json_out)]
-    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    timeout = 120 if rt is None else rt.timeout(120)
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def _stop(proc: subprocess.Popen[str]) -> None:
@@ -90,6 +95,7 @@ def _stop(proc: subprocess.Popen[str]) -> None:
 
 
 def _run(
+    rt: Any,
     base: str,
     tmp_path: Path,
     emu_args: list[str],
@@ -98,12 +104,12 @@ def _run(
 ):
     """The emulator with ``emu_args``, ``before(base, channel)``, then the check with ``args``."""
     channel = f"k{os.getpid() % 10000}{len(list(tmp_path.parent.iterdir())) % 100}"
-    proc = _emulator(base, channel, *emu_args)
+    proc = _emulator(rt, base, channel, *emu_args)
     out = tmp_path / "check.json"
     try:
         if before is not None:
             before(base, channel)
-        res = _check(base, channel, *args, json_out=out)
+        res = _check(base, channel, *args, json_out=out, rt=rt)
     finally:
         _stop(proc)
     report = json.loads(out.read_text()) if out.exists() else None
@@ -114,17 +120,18 @@ def _items(report: dict) -> dict[str, dict]:
     return {i["name"]: i for i in report["items"]}
 
 
-def test_passive_on_a_correct_rig_passes(base: str, tmp_path: Path) -> None:
-    res, report = _run(base, tmp_path, ["--scenario", "paper"], ["--listen-s", "1.5"])
+def test_passive_on_a_correct_rig_passes(rt: Any, base: str, tmp_path: Path) -> None:
+    res, report = _run(rt, base, tmp_path, ["--scenario", "paper"], ["--listen-s", "1.5"])
     assert res.returncode == 0, res.stdout + res.stderr
     items = _items(report)
-    assert items["ENC_POS"]["figures"]["count"] > 500, "or this test checks nothing"
+    # 1.5 s of encoder at the loop rate (a stalled host skips some periods)
+    assert items["ENC_POS"]["figures"]["count"] > 0.5 * 1.5 * rt.rate_hz, "or this checks nothing"
     assert items["DRV2 state"]["verdict"] == "PASS"
     assert "overall: PASS" in res.stdout
 
 
-def test_jog_on_a_correct_rig_passes(base: str, tmp_path: Path) -> None:
-    res, report = _run(base, tmp_path, ["--scenario", "paper"], JOG)
+def test_jog_on_a_correct_rig_passes(rt: Any, base: str, tmp_path: Path) -> None:
+    res, report = _run(rt, base, tmp_path, ["--scenario", "paper"], JOG)
     assert res.returncode == 0, res.stdout + res.stderr
     items = _items(report)
     for name in ("DRV1 sign", "DRV2 sign", "backlash gap", "preload"):
@@ -132,8 +139,8 @@ def test_jog_on_a_correct_rig_passes(base: str, tmp_path: Path) -> None:
     assert len(items["backlash gap"]["figures"]["measured_rad"]) >= 2
 
 
-def test_jog_names_drive_1_on_a_miswired_rig(base: str, tmp_path: Path) -> None:
-    res, report = _run(base, tmp_path, ["--scenario", "paper", "--miswire-drive", "1"], JOG)
+def test_jog_names_drive_1_on_a_miswired_rig(rt: Any, base: str, tmp_path: Path) -> None:
+    res, report = _run(rt, base, tmp_path, ["--scenario", "paper", "--miswire-drive", "1"], JOG)
     assert res.returncode == 1, res.stdout + res.stderr
     items = _items(report)
     assert items["DRV1 sign"]["verdict"] == "FAIL"
@@ -141,10 +148,10 @@ def test_jog_names_drive_1_on_a_miswired_rig(base: str, tmp_path: Path) -> None:
     assert items["DRV2 sign"]["verdict"] == "PASS"
 
 
-def test_jog_names_the_gap_on_a_rig_with_twice_the_gap(base: str, tmp_path: Path) -> None:
+def test_jog_names_the_gap_on_a_rig_with_twice_the_gap(rt: Any, base: str, tmp_path: Path) -> None:
     rig = tmp_path / "gap2.toml"
     rig.write_text('base = "paper"\nname = "gap2"\n[plant]\nbacklash_half_gap_rad = 0.04\n')
-    res, report = _run(base, tmp_path, ["--scenario", str(rig)], [*JOG, "--scenario", "paper"])
+    res, report = _run(rt, base, tmp_path, ["--scenario", str(rig)], [*JOG, "--scenario", "paper"])
     assert res.returncode == 1, res.stdout + res.stderr
     items = _items(report)
     assert items["DRV1 sign"]["verdict"] == "PASS"
@@ -163,12 +170,13 @@ def test_jog_without_limits_is_bad_input(base: str) -> None:
 # ------------------------------------------------------------------ the odrive profile
 
 
-def test_odrive_passive_on_a_correct_rig_passes(base: str, tmp_path: Path) -> None:
-    res, report = _run(base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", "--listen-s", "1.5"])
+def test_odrive_passive_on_a_correct_rig_passes(rt: Any, base: str, tmp_path: Path) -> None:
+    res, report = _run(rt, base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", "--listen-s", "1.5"])
     assert res.returncode == 0, res.stdout + res.stderr
     assert report["profile"] == "odrive"
     items = _items(report)
-    assert items["ENC_POS"]["figures"]["count"] > 500, "or this test checks nothing"
+    # 1.5 s of encoder at the loop rate (a stalled host skips some periods)
+    assert items["ENC_POS"]["figures"]["count"] > 0.5 * 1.5 * rt.rate_hz, "or this checks nothing"
     assert "DRV1_STATUS" not in items
     for name in ("DRV1 state", "DRV2 state"):
         assert items[name]["verdict"] == "PASS", items[name]
@@ -191,9 +199,9 @@ def _estop_axis_1(base: str, channel: str) -> None:
     time.sleep(0.25)  # two Heartbeats report it
 
 
-def test_odrive_axis_error_at_start_fails_naming_it(base: str, tmp_path: Path) -> None:
+def test_odrive_axis_error_at_start_fails_naming_it(rt: Any, base: str, tmp_path: Path) -> None:
     res, report = _run(
-        base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", *JOG], before=_estop_axis_1
+        rt, base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", *JOG], before=_estop_axis_1
     )
     assert res.returncode == 1, res.stdout + res.stderr
     items = _items(report)
@@ -206,8 +214,8 @@ def test_odrive_axis_error_at_start_fails_naming_it(base: str, tmp_path: Path) -
     assert items["DRV1 sign"]["verdict"] == "SKIP"
 
 
-def test_odrive_jog_on_a_correct_rig_passes(base: str, tmp_path: Path) -> None:
-    res, report = _run(base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", *JOG])
+def test_odrive_jog_on_a_correct_rig_passes(rt: Any, base: str, tmp_path: Path) -> None:
+    res, report = _run(rt, base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", *JOG])
     assert res.returncode == 0, res.stdout + res.stderr
     items = _items(report)
     for name in ("DRV1 sign", "DRV2 sign", "backlash gap", "preload"):
@@ -216,9 +224,9 @@ def test_odrive_jog_on_a_correct_rig_passes(base: str, tmp_path: Path) -> None:
     assert report["jog"]["stopped"] is None
 
 
-def test_odrive_jog_names_drive_2_on_a_miswired_rig(base: str, tmp_path: Path) -> None:
+def test_odrive_jog_names_drive_2_on_a_miswired_rig(rt: Any, base: str, tmp_path: Path) -> None:
     emu = [*ODRIVE_EMU, "--miswire-drive", "2"]
-    res, report = _run(base, tmp_path, emu, ["--profile", "odrive", *JOG])
+    res, report = _run(rt, base, tmp_path, emu, ["--profile", "odrive", *JOG])
     assert res.returncode == 1, res.stdout + res.stderr
     items = _items(report)
     assert items["DRV1 sign"]["verdict"] == "PASS"
@@ -227,14 +235,16 @@ def test_odrive_jog_names_drive_2_on_a_miswired_rig(base: str, tmp_path: Path) -
     assert report["jog"]["stopped"] is None  # disarmed cleanly, no envelope trip
 
 
-def test_odrive_jog_names_the_gap_on_a_rig_with_twice_the_gap(base: str, tmp_path: Path) -> None:
+def test_odrive_jog_names_the_gap_on_a_rig_with_twice_the_gap(
+    rt: Any, base: str, tmp_path: Path
+) -> None:
     rig = tmp_path / "gap2.toml"
     rig.write_text('base = "paper"\nname = "gap2"\n[plant]\nbacklash_half_gap_rad = 0.04\n')
     # The check's profile from the scenario's [drive] profile (no --profile).
     ours = tmp_path / "odrive.toml"
     ours.write_text('base = "paper"\nname = "paper-odrive"\n[drive]\nprofile = "odrive"\n')
     emu = [*ODRIVE_EMU, "--scenario", str(rig)]
-    res, report = _run(base, tmp_path, emu, [*JOG, "--scenario", str(ours)])
+    res, report = _run(rt, base, tmp_path, emu, [*JOG, "--scenario", str(ours)])
     assert res.returncode == 1, res.stdout + res.stderr
     assert report["profile"] == "odrive"
     items = _items(report)

@@ -188,9 +188,9 @@ def test_a_bad_fault_plan_is_refused_before_any_process_starts(tmp_path):
         assert [x.name for x in tmp_path.iterdir()] == ["faults.toml"]  # no run directory
 
 
-def test_hil_tolerates_host_stalls_by_default_and_says_so(tmp_path):
+def test_hil_tolerates_host_stalls_by_default_and_says_so(tmp_path, rt):
     out = tmp_path / "h.json"
-    p = run("hil", "--duration", "1", "--quiet", "--json", str(out))
+    p = run("hil", "--duration", "1", "--quiet", "--json", str(out), *rt.rate_args)
     assert p.returncode in (0, 1), p.stderr  # 1: a stall beyond even 45 ms (README)
     data = json.loads(out.read_text())
     assert data["encoder_timeout_us"] == pytest.approx(45_000)

@@ -3,7 +3,9 @@
 The client is not the controller: it sends DBC frames made with the codec and
 records every frame the emulator sends. Lockstep runs give exact plant times
 (the client counts ENC_POS frames: the k-th one is plant time k * period);
-realtime runs use the unixcan frame timestamps (the sender's clock at send).
+realtime runs use the unixcan frame timestamps (the sender's clock at send), at
+the rate this host holds (the ``rt`` fixture, tests/conftest.py): what they check
+is behaviour in wall time (a 50 ms watchdog, a 100 ms silence), whatever the rate.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ pytestmark = pytest.mark.integration
 CODEC = Codec.load()
 ID = {name: CODEC.frame_id(name) for name in CODEC.messages}
 NAME = {fid: name for name, fid in ID.items()}
-PERIOD = 0.001
+PERIOD = 0.001  # lockstep runs: the scenario's 1 kHz
 TORQUE = int(DriveMode.TORQUE)
 DISABLE = int(DriveMode.DISABLE)
 INIT, RUNNING = 0, 2  # ControllerState values
@@ -507,48 +509,49 @@ def test_injected_faults_are_observable_on_the_bus(bus_dir):
     assert emulator.summary["received"]["DRV1_CMD"] == 500 - 80
 
 
-def test_realtime_drop_and_bus_silence(bus_dir):
+def test_realtime_drop_and_bus_silence(bus_dir, rt):
     client = Client(bus_dir, "rtf")
     emulator = start(
-        bus_dir, "rtf",
+        bus_dir, "rtf", *rt.rate_args,
         "--timing", "realtime", "--release", "start", "--duration", "1.2",
         "--fault", "drop:message=ENC_POS,probability=0.2,start_s=0.2,duration_s=0.4",
         "--fault", "bus_silence:start_s=0.7,duration_s=0.1",
     )  # fmt: skip
     try:
-        emulator.finish(sig=None, timeout=60)
+        emulator.finish(sig=None, timeout=rt.timeout(60))
     finally:
         client.close()
     assert_clean_exit(emulator, bus_dir, "rtf")
+    rate = rt.rate_hz
     t0 = emulator.summary["realtime"]["epoch_t0"]
     enc = [(f.stamp - t0, f.data[6] & 15) for f in client.of("ENC_POS")]
     window = [c for t, c in enc if 0.2 <= t < 0.6]
     gaps = sum(((b - a) & 15) - 1 for a, b in itertools.pairwise(window))
     dropped = emulator.summary["faults_injected"]["dropped"]["ENC_POS"]
-    assert 40 <= dropped <= 130  # about 20 % of 400
+    assert 0.1 * rate <= dropped <= 0.325 * rate  # about 20 % of the 0.4 s window's periods
     assert gaps == pytest.approx(dropped, abs=3)
     quiet = [f for f in client.frames if 0.7 <= f.stamp - t0 < 0.8]
     assert quiet == []
     around = [f.stamp - t0 for f in client.frames if 0.6 <= f.stamp - t0 < 0.9]
     assert max(b - a for a, b in itertools.pairwise(around)) >= 0.099
     silenced = emulator.summary["faults_injected"]["silenced"]["ENC_POS"]
-    # 100 periods in the window: each silenced, or skipped by a host stall (then never
-    # sent either; the run's skips are counted over the whole run, not per window).
+    # 0.1 s of periods in the window: each silenced, or skipped by a host stall (then
+    # never sent either; the run's skips are counted over the whole run, not per window).
     skipped = emulator.summary["realtime"]["skipped_periods"]
-    assert 95 - skipped <= silenced <= 101, skipped
+    assert 0.095 * rate - skipped <= silenced <= 0.1 * rate + 1, skipped
     stamps = [t for t, _ in enc if t < 0.2]
     intervals = sorted(b - a for a, b in itertools.pairwise(stamps))
-    assert intervals[len(intervals) // 2] == pytest.approx(PERIOD, abs=5e-5)
+    assert intervals[len(intervals) // 2] == pytest.approx(rt.period_s, abs=5e-5)
 
 
 # --------------------------------------------------------------------------- realtime watchdog
 
 
-def _watchdog_window_once(bus_dir, channel: str) -> tuple[float, float, float]:
+def _watchdog_window_once(bus_dir, channel: str, rt: Any) -> tuple[float, float, float]:
     client = Client(bus_dir, channel)
-    emulator = start(bus_dir, channel, "--timing", "realtime")
+    emulator = start(bus_dir, channel, *rt.rate_args, "--timing", "realtime")
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + rt.timeout(30)
         while True:  # wait for the boot
             assert time.monotonic() < deadline, "the drives never became IDLE"
             frames = client.of("DRV1_STATUS")
@@ -577,29 +580,29 @@ def _watchdog_window_once(bus_dir, channel: str) -> tuple[float, float, float]:
     assert first_fault.raw()["Fault"] == DriveFault.TIMEOUT
     trip = next(t for t in emulator.summary["transitions"] if t["cause"] == "watchdog")
     trip_wall = emulator.summary["realtime"]["epoch_t0"] + trip["t"]
-    lag = emulator.summary["realtime"]["lag"]
-    assert lag["p50_us"] < 200
-    return first_fault.stamp - last, trip_wall - last, lag["max_us"]
+    # How late the emulator ran is the benchmarks' subject (tools/bench_emulator.py).
+    return first_fault.stamp - last, trip_wall - last, emulator.summary["realtime"]["lag"]["max_us"]
 
 
-def test_realtime_arming_and_watchdog_window(bus_dir):
+def test_realtime_arming_and_watchdog_window(bus_dir, rt):
     # The exact 50 ms window is checked in lockstep above; in real time this shared VM
     # can stall a process for milliseconds (README), so a window missed because of a
     # stall is tried again, up to three times.
     tries: list[object] = []
     for attempt in range(3):
         try:
-            seen, trip, lag_max_us = _watchdog_window_once(bus_dir, f"rtw{attempt}")
+            seen, trip, lag_max_us = _watchdog_window_once(bus_dir, f"rtw{attempt}", rt)
         except AssertionError as exc:  # a stall before the drive was seen ARMED: again
             tries.append(f"attempt {attempt}: {str(exc).splitlines()[0]}")
             continue
         tries.append((seen, trip, lag_max_us))
         # Status frames come every 10 ms: the first one showing the trip is at most
         # one status period (plus scheduling slack) after it.
-        seen_ok = 0.050 <= seen <= 0.050 + 2 * PERIOD + 0.010 + 0.003
-        # The emulator dates the trip to the sub-step; in the bus clock it is 50..52 ms
-        # after the client sent its last command.
-        trip_ok = 0.050 - 1e-4 <= trip <= 0.050 + 2 * PERIOD
+        period = rt.period_s
+        seen_ok = 0.050 <= seen <= 0.050 + 2 * period + 0.010 + 0.003
+        # The emulator dates the trip to the sub-step; in the bus clock it is 50 ms and
+        # at most two periods after the client sent its last command.
+        trip_ok = 0.050 - 1e-4 <= trip <= 0.050 + 2 * period
         if seen_ok and trip_ok:
             return
     pytest.fail(f"watchdog window missed in every try (seen, trip, lag max us): {tries}")
@@ -608,14 +611,14 @@ def test_realtime_arming_and_watchdog_window(bus_dir):
 # --------------------------------------------------------------------------- realtime E2E burst
 
 
-def test_realtime_flood_of_stale_and_forged_drv1_commands_faults_drv1_with_protocol(bus_dir):
-    """A good stream with 2000/s replayed (stale) and forged DRV1_CMD frames interleaved."""
+def test_realtime_flood_of_stale_and_forged_drv1_commands_faults_drv1_with_protocol(bus_dir, rt):
+    """A good stream with a replayed (stale) and a forged DRV1_CMD frame every period."""
     client = Client(bus_dir, "rtp")
-    emulator = start(bus_dir, "rtp", "--timing", "realtime")
+    emulator = start(bus_dir, "rtp", *rt.rate_args, "--timing", "realtime")
     forger = CODEC.encoder("DRV1_CMD")
     first_bad = None
     try:
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + rt.timeout(30)
         while True:  # wait for the boot
             assert time.monotonic() < deadline, "the drives never became IDLE"
             frames = client.of("DRV1_STATUS")
@@ -657,7 +660,7 @@ def test_realtime_flood_of_stale_and_forged_drv1_commands_faults_drv1_with_proto
     assert rejected["stale"] >= 190 and rejected["crc"] >= 190  # two per period for 200 ms
     # The 5th bad frame came within 3 periods of the 1st (bus clock; loose for a busy host).
     assert first_bad is not None
-    assert 0.0 < s["realtime"]["epoch_t0"] + trip["t"] - first_bad < 0.010
+    assert 0.0 < s["realtime"]["epoch_t0"] + trip["t"] - first_bad < 10 * rt.period_s
     after = [f.raw() for f in client.of("DRV1_STATUS") if first_bad + 0.02 < f.stamp <= last]
     assert after and all(
         f["State"] == DriveState.FAULT and f["Fault"] == DriveFault.PROTOCOL for f in after

@@ -223,12 +223,12 @@ def test_lockstep_heartbeats_follow_the_axes_and_report_the_watchdog(lockstep_ru
 # --------------------------------------------------------------------------- realtime
 
 
-def test_realtime_silent_master_trips_the_watchdog(bus_dir):
+def test_realtime_silent_master_trips_the_watchdog(bus_dir, rt):
     channel = "odrt"
     master = Master(bus_dir, channel)
-    emulator = start(bus_dir, channel, "--timing", "realtime")
+    emulator = start(bus_dir, channel, *rt.rate_args, "--timing", "realtime")
     try:
-        give_up = time.monotonic() + 30
+        give_up = time.monotonic() + rt.timeout(30)
         while not master.heartbeats(1):
             assert time.monotonic() < give_up, "no heartbeat from the emulator"
             assert emulator.proc.poll() is None, emulator.finish(None).stderr
@@ -252,7 +252,7 @@ def test_realtime_silent_master_trips_the_watchdog(bus_dir):
         # the first one that is not says why, at most one heartbeat period after the trip.
         stamp, tripped = next((s, hb) for s, hb in after if hb.axis_state is AxisState.IDLE)
         assert tripped.axis_error is AxisError.WATCHDOG_TIMER_EXPIRED
-        assert 0.050 <= stamp - last <= 0.050 + 0.100 + 0.010
+        assert 0.050 <= stamp - last <= 0.050 + 2 * rt.period_s + 0.100 + 0.010
     for name in ("DRV1", "DRV2"):
         axis = emulator.summary["axes"][name]
         assert axis["state"] == "IDLE" and axis["trips"]["watchdog"] == 1

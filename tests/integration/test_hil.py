@@ -10,6 +10,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -45,20 +46,22 @@ def test_lockstep_hil_matches_offline_simulation():
     assert res.summary.loop.phase == "STOPPED"
 
 
-def _start_emulator(env: dict[str, str], channel: str, *extra: str) -> subprocess.Popen[bytes]:
+def _start_emulator(
+    env: dict[str, str], channel: str, rt: Any, *extra: str
+) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [PY, "-m", "firmware_sim", "-i", "unixcan", "-c", channel, "--scenario", "paper",
-         "--release", "running", "--log-level", "WARNING", *extra],
+         "--release", "running", "--log-level", "WARNING", *rt.rate_args, *extra],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
     )  # fmt: skip
 
 
 def _start_controller(
-    env: dict[str, str], channel: str, out: Path, *extra: str
+    env: dict[str, str], channel: str, out: Path, rt: Any, *extra: str
 ) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [PY, "-m", "dadhil", "run", "-i", "unixcan", "-c", channel, "--scenario", "paper",
-         "--duration", "30", "--quiet", "--json", str(out), *extra],
+         "--duration", "30", "--quiet", "--json", str(out), *rt.rate_args, *extra],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 
@@ -110,17 +113,17 @@ bus.shutdown()
 
 
 def _kill_emulator_once(
-    env, base, channel: str, out: Path, *extra: str, flood: bool = False
+    env, base, channel: str, out: Path, rt: Any, *extra: str, flood: bool = False
 ) -> tuple[float, int, str, dict]:
     codec = Codec.load()
     listener = can.Bus(interface="unixcan", channel=channel, base_dir=str(base))
-    emu = _start_emulator(env, channel)
-    ctrl = _start_controller(env, channel, out, *extra)
+    emu = _start_emulator(env, channel, rt)
+    ctrl = _start_controller(env, channel, out, rt, *extra)
     flooder = None
     try:
         # A host stall may stop it before RUNNING: kill anyway, the loop below retries.
         with contextlib.suppress(AssertionError):
-            _wait_running(listener, codec)
+            _wait_running(listener, codec, rt.timeout(15))
         _drain(listener, 0.05)  # read what queued up before leaving the bus
         listener.shutdown()
         if flood:
@@ -129,7 +132,7 @@ def _kill_emulator_once(
         emu.kill()
         killed = time.time()
         emu.wait()
-        _, err = ctrl.communicate(timeout=20)
+        _, err = ctrl.communicate(timeout=rt.timeout(20))
     finally:
         for p in (emu, ctrl, flooder):
             if p is not None and p.poll() is None:
@@ -143,10 +146,10 @@ def _drain(bus: can.BusABC, seconds: float) -> None:
         bus.recv(0.01)
 
 
-def test_emulator_killed_puts_controller_in_safe(bus_env, tmp_path):
+def test_emulator_killed_puts_controller_in_safe(bus_env, tmp_path, rt):
     """A smoke test of the shell: the 3-period rule itself is tests/unit/test_supervisor.py's."""
     env, base = bus_env
-    killed, code, err, summary = _kill_emulator_once(env, base, "k1", tmp_path / "run.json")
+    killed, code, err, summary = _kill_emulator_once(env, base, "k1", tmp_path / "run.json", rt)
     assert code == 1
     assert "encoder timeout" in err.strip().splitlines()[-1]
     assert summary["safe_cause"] == "encoder_timeout"
@@ -157,31 +160,31 @@ def test_emulator_killed_puts_controller_in_safe(bus_env, tmp_path):
         assert summary["safe_entered_wall"] - killed < 0.1
 
 
-def test_a_flood_of_other_frames_does_not_delay_the_encoder_timeout(bus_env, tmp_path):
+def test_a_flood_of_other_frames_does_not_delay_the_encoder_timeout(bus_env, tmp_path, rt):
     """20,000 frames/s of IDs the controller does not read while the encoder dies."""
     env, base = bus_env
     killed, code, err, summary = _kill_emulator_once(
-        env, base, "fl", tmp_path / "run.json", "--encoder-timeout-ms", "25", flood=True
+        env, base, "fl", tmp_path / "run.json", rt, "--encoder-timeout-ms", "25", flood=True
     )
     assert code == 1
     assert summary["safe_cause"] == "encoder_timeout", err
     if summary["safe_entered_wall"] >= killed:  # not tripped early by a host stall
         # Today's figure before the fix: 44-52 ms. The timeout is 25 ms; the rest is
-        # the last frame's age at the kill and scheduling on this shared VM.
-        assert summary["safe_entered_wall"] - killed < 0.035
+        # the last frame's age at the kill (up to a period) and scheduling on this VM.
+        assert summary["safe_entered_wall"] - killed < 0.034 + rt.period_s
 
 
-def test_controller_killed_drives_disarm_by_watchdog(bus_env, tmp_path):
+def test_controller_killed_drives_disarm_by_watchdog(bus_env, tmp_path, rt):
     env, base = bus_env
     codec = Codec.load()
     listener = can.Bus(interface="unixcan", channel="k2", base_dir=str(base))
-    emu = _start_emulator(env, "k2")
+    emu = _start_emulator(env, "k2", rt)
     # Tolerant of host stalls (this VM stalls up to ~80 ms at times): this test is about
     # the drives' watchdog, not the encoder's, so a stall while arming must not end it SAFE.
-    ctrl = _start_controller(env, "k2", tmp_path / "run.json", "--encoder-timeout-ms", "500")
+    ctrl = _start_controller(env, "k2", tmp_path / "run.json", rt, "--encoder-timeout-ms", "500")
     try:
         try:
-            _wait_running(listener, codec)
+            _wait_running(listener, codec, rt.timeout(15))
         except AssertionError as e:
             ctrl.kill()
             _, err = ctrl.communicate(timeout=10)
@@ -209,8 +212,9 @@ def test_controller_killed_drives_disarm_by_watchdog(bus_env, tmp_path):
                 p.send_signal(signal.SIGTERM)
                 p.wait(timeout=10)
     assert set(faults) == {1, 2}, "both drives must disarm by their command watchdog"
-    # 50 ms watchdog, then at most one 10 ms status period before it shows (plus scheduling).
-    assert max(faults.values()) < 0.05 + 0.01 + 0.1
+    # 50 ms watchdog (seen at the emulator's next period), then at most one 10 ms status
+    # period before it shows (plus scheduling).
+    assert max(faults.values()) < 0.05 + 2 * rt.period_s + 0.01 + 0.1
 
 
 def _leftovers(marker: str) -> list[str]:
@@ -227,21 +231,23 @@ def _leftovers(marker: str) -> list[str]:
     return found
 
 
-def _hil(tmp_path: Path, *args: str) -> subprocess.Popen[str]:
+def _hil(tmp_path: Path, rt: Any, *args: str) -> subprocess.Popen[str]:
+    """``dadhil hil`` in realtime at the rate this host holds (``rt``, tests/conftest.py)."""
     tmp = tmp_path / "tmp"
     tmp.mkdir(exist_ok=True)
     env = {**os.environ, "TMPDIR": str(tmp)}
     # 50 ms: this shared VM stalls processes for milliseconds at times (README); these
     # tests are about clean-up and drive faults, not the 3-period encoder timeout.
     return subprocess.Popen(
-        [PY, "-m", "dadhil", "hil", "--quiet", "--encoder-timeout-ms", "50", *args],
+        [PY, "-m", "dadhil", "hil", "--quiet", "--encoder-timeout-ms", "50", *rt.rate_args,
+         *args],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 
 
-def test_hil_leaves_no_process_or_socket(tmp_path):
-    p = _hil(tmp_path, "--duration", "1", "--json", str(tmp_path / "h.json"))
-    _, err = p.communicate(timeout=60)
+def test_hil_leaves_no_process_or_socket(tmp_path, rt):
+    p = _hil(tmp_path, rt, "--duration", "1", "--json", str(tmp_path / "h.json"))
+    _, err = p.communicate(timeout=rt.timeout(60))
     # 1: a host stall longer than the drives' 50 ms watchdog (README) ended it in SAFE;
     # the subject here is what is left behind, which must be nothing either way.
     assert p.returncode in (0, 1), err
@@ -249,10 +255,10 @@ def test_hil_leaves_no_process_or_socket(tmp_path):
     for key in ("rmse_rad", "rmse_steady_rad", "settling_time_s", "recovery_time_s",
                 "latency_p50_us", "latency_p99_us", "missed_cycles", "cycles"):  # fmt: skip
         assert key in data
-    # 1 s at 1 kHz: every period a cycle, or coasted (frames lost, or periods the emulator
-    # skipped in a host stall: realtime, the controller's time is the plant's).
+    # 1 s: every period a cycle, or coasted (frames lost, or periods the emulator skipped
+    # in a host stall: realtime, the controller's time is the plant's).
     periods = data["cycles"] + data["lost_encoder_frames"] + data["skipped_encoder_periods"]
-    assert periods >= 1000 or (p.returncode == 1 and data["cause"]), data
+    assert periods >= round(rt.rate_hz) or (p.returncode == 1 and data["cause"]), data
     # Over the controller's run the preloaded dual drive holds its meshes, unless the
     # host stalled the emulator (skipped periods: the drives held stale commands).
     if p.returncode == 0 and data["emulator"]["realtime"]["skipped_periods"] == 0:
@@ -262,11 +268,11 @@ def test_hil_leaves_no_process_or_socket(tmp_path):
 
 
 @pytest.mark.parametrize("after_s", [0.2, 1.2])
-def test_hil_ctrl_c_at_any_moment_cleans_up(tmp_path, after_s):
-    p = _hil(tmp_path, "--duration", "20")
+def test_hil_ctrl_c_at_any_moment_cleans_up(tmp_path, after_s, rt):
+    p = _hil(tmp_path, rt, "--duration", "20")
     time.sleep(after_s)
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=30)
+    _, err = p.communicate(timeout=rt.timeout(30))
     assert p.returncode in (1, 130, -signal.SIGINT)  # SAFE, or interrupted while starting
     assert p.returncode == -signal.SIGINT or "SIGINT" in err or "interrupted" in err
     assert list((tmp_path / "tmp").iterdir()) == []
@@ -274,11 +280,11 @@ def test_hil_ctrl_c_at_any_moment_cleans_up(tmp_path, after_s):
     assert _leftovers(str(tmp_path)) == []
 
 
-def test_drive_fault_mid_run_ends_in_safe_naming_it(tmp_path):
+def test_drive_fault_mid_run_ends_in_safe_naming_it(tmp_path, rt):
     p = _hil(
-        tmp_path, "--duration", "5", "--fault", "drive_fault:drive=1,start_s=1.0,fault=OVERTEMP"
+        tmp_path, rt, "--duration", "5", "--fault", "drive_fault:drive=1,start_s=1.0,fault=OVERTEMP"
     )
-    _, err = p.communicate(timeout=60)
+    _, err = p.communicate(timeout=rt.timeout(60))
     assert p.returncode == 1
     last = err.strip().splitlines()[-1]
     assert "DRV1 FAULT (OVERTEMP)" in last
@@ -293,10 +299,10 @@ def test_emulator_that_dies_at_start_is_reported_at_once():
     assert "emulator process exited" in res.cause and "--spin-us" in res.cause
 
 
-def test_a_hil_killed_with_sigkill_is_cleaned_up_by_the_next_start(tmp_path):
-    p = _hil(tmp_path, "--duration", "20")
+def test_a_hil_killed_with_sigkill_is_cleaned_up_by_the_next_start(tmp_path, rt):
+    p = _hil(tmp_path, rt, "--duration", "20")
     tmp = tmp_path / "tmp"
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + rt.timeout(30)
     while time.monotonic() < deadline and not list(tmp.glob("dadhil-hil-*")):
         time.sleep(0.05)
     time.sleep(0.5)
@@ -309,8 +315,8 @@ def test_a_hil_killed_with_sigkill_is_cleaned_up_by_the_next_start(tmp_path):
     other.mkdir()
     link = tmp / "dadhil-hil-999999-link"
     link.symlink_to(tmp_path)
-    q = _hil(tmp_path, "--duration", "0.5")
-    q.communicate(timeout=60)
+    q = _hil(tmp_path, rt, "--duration", "0.5")
+    q.communicate(timeout=rt.timeout(60))
     assert not any(path.exists() for path in left)
     assert other.exists()  # PID 1 lives
     assert link.is_symlink() and tmp_path.exists()

@@ -17,7 +17,7 @@ import pytest
 pytestmark = pytest.mark.integration
 
 
-def _hil(tmp_path: Path, *args: str) -> dict:
+def _hil(tmp_path: Path, *args: str, rate_hz: float = 1000.0) -> dict:
     out = tmp_path / "hil.json"
     res = subprocess.run(
         [sys.executable, "-m", "dadhil", "hil", "--profile", "odrive", "--quiet",
@@ -27,13 +27,14 @@ def _hil(tmp_path: Path, *args: str) -> dict:
     assert res.returncode == 0, res.stderr
     summary = json.loads(out.read_text())
     assert summary["cause"] is None and summary["phase"] == "STOPPED"
+    periods = round(10 * rate_hz)  # paper: 10 s
     if summary["timing"] == "lockstep":
-        assert summary["cycles"] == 10_000  # paper: 10 s at 1 kHz
+        assert summary["cycles"] == periods
     else:  # a host stall skips encoder periods (coasted and counted): the run is 10 s all the same
         coasted = summary["lost_encoder_frames"] + summary["skipped_encoder_periods"]
-        assert summary["cycles"] + coasted >= 10_000
+        assert summary["cycles"] + coasted >= periods
         # Most periods had their reading (14 % steal skipped 1,436 of 10,000 periods once).
-        assert summary["cycles"] >= 7_000
+        assert summary["cycles"] >= 0.7 * periods
     assert summary["emulator"]["profile"] == "odrive"
     assert summary["profile"] == "odrive"  # the controller's side says so too
     assert summary["bus"].startswith("unixcan channel hil ")
@@ -48,13 +49,13 @@ def test_hil_over_the_odrive_profile_meets_the_native_targets(tmp_path: Path) ->
     assert summary["rmse_steady_rad"] <= 0.0015
 
 
-def test_hil_over_the_odrive_profile_in_realtime_runs_clean(tmp_path: Path) -> None:
+def test_hil_over_the_odrive_profile_in_realtime_runs_clean(tmp_path: Path, rt) -> None:
     """Realtime: every cycle, both axes armed until the end, no watchdog trip. The
     tracking bound is loose on purpose: on this shared VM the second-half error
     follows the host's load (0.0004 rad quiet, 0.0026 rad with two other jobs
     running); the quiet-host figures are in the README."""
     # 45 ms: host stalls are not this test's subject; still below the axes' 50 ms watchdog.
-    summary = _hil(tmp_path, "--encoder-timeout-ms", "45")
+    summary = _hil(tmp_path, "--encoder-timeout-ms", "45", *rt.rate_args, rate_hz=rt.rate_hz)
     assert summary["rmse_rad"] <= 0.02
     for axis in summary["emulator"]["axes"].values():
         assert not any(axis["trips"].values()), axis

@@ -10,6 +10,9 @@ operator's tool would):
 * an axis error while RUNNING (here an Estop frame to drive 2's node) is a drive
   FAULT for the controller: it ends SAFE naming the axis error, exit 1, and
   leaves both axes IDLE.
+
+Both nodes run at the rate this host holds (``rt``, tests/conftest.py): the 50 ms
+watchdog is a matter of wall time, not of the rate.
 """
 
 from __future__ import annotations
@@ -65,26 +68,26 @@ def bus(tmp_path: Path):
                 p.kill()
 
 
-def _start_pair(start, out: Path) -> tuple[subprocess.Popen[str], subprocess.Popen[str]]:
+def _start_pair(start, out: Path, rt) -> tuple[subprocess.Popen[str], subprocess.Popen[str]]:
     emu = start(
         "firmware_sim", "-i", "unixcan", "-c", "od", "--scenario", "paper", "--profile",
-        "odrive", "--release", "running", "--log-level", "WARNING",
+        "odrive", "--release", "running", "--log-level", "WARNING", *rt.rate_args,
     )  # fmt: skip
     # A host stall while arming must not end the run SAFE: this is about the axes.
     ctrl = start(
         "dadhil", "run", "-i", "unixcan", "-c", "od", "--scenario", "paper", "--profile",
         "odrive", "--duration", "30", "--quiet", "--encoder-timeout-ms", "500",
-        "--json", str(out),
+        "--json", str(out), *rt.rate_args,
     )  # fmt: skip
     return emu, ctrl
 
 
-def _wait_running(listener: can.BusABC, ctrl: subprocess.Popen[str]) -> None:
+def _wait_running(listener: can.BusABC, ctrl: subprocess.Popen[str], rt) -> None:
     """Until both axes report CLOSED_LOOP_CONTROL and the controller says RUNNING."""
     rx = CODEC.receiver(None)
     closed = dict.fromkeys(NODES, False)
     running = False
-    deadline = time.monotonic() + 20.0
+    deadline = time.monotonic() + rt.timeout(20.0)
     while time.monotonic() < deadline:
         msg = listener.recv(0.1)
         if msg is None:
@@ -117,10 +120,10 @@ def _heartbeats_until(
     return out
 
 
-def test_a_killed_controller_leaves_both_axes_idle_by_their_watchdog(bus, tmp_path):
+def test_a_killed_controller_leaves_both_axes_idle_by_their_watchdog(bus, tmp_path, rt):
     listener, start = bus
-    _emu, ctrl = _start_pair(start, tmp_path / "run.json")
-    _wait_running(listener, ctrl)
+    _emu, ctrl = _start_pair(start, tmp_path / "run.json", rt)
+    _wait_running(listener, ctrl, rt)
     ctrl.kill()
     beats = _heartbeats_until(listener, 1.0)
     for node in NODES:
@@ -131,16 +134,18 @@ def test_a_killed_controller_leaves_both_axes_idle_by_their_watchdog(bus, tmp_pa
         assert tripped, f"axis {node} never reported IDLE after the controller died: {beats}"
         t, hb = tripped[0]
         assert hb.axis_error & AxisError.WATCHDOG_TIMER_EXPIRED, hb
-        # 50 ms watchdog, then at most one 100 ms heartbeat period before it shows
-        # (plus scheduling on this shared VM; the kill itself is not instant).
-        assert t < 0.05 + 0.1 + 0.1, f"axis {node} reported its watchdog {t * 1e3:.0f} ms late"
+        # 50 ms watchdog (seen at the emulator's next period), then at most one 100 ms
+        # heartbeat period before it shows (plus scheduling on this shared VM; the
+        # kill itself is not instant).
+        late = 0.05 + 2 * rt.period_s + 0.1 + 0.1
+        assert t < late, f"axis {node} reported its watchdog {t * 1e3:.0f} ms late"
 
 
-def test_an_axis_error_while_running_ends_the_controller_safe(bus, tmp_path):
+def test_an_axis_error_while_running_ends_the_controller_safe(bus, tmp_path, rt):
     listener, start = bus
     out = tmp_path / "run.json"
-    _emu, ctrl = _start_pair(start, out)
-    _wait_running(listener, ctrl)
+    _emu, ctrl = _start_pair(start, out, rt)
+    _wait_running(listener, ctrl, rt)
     # An operator's tool sends the ODrive's own Estop to drive 2's node.
     listener.send(
         can.Message(
@@ -149,7 +154,7 @@ def test_an_axis_error_while_running_ends_the_controller_safe(bus, tmp_path):
             is_extended_id=False,
         )
     )
-    _, err = ctrl.communicate(timeout=20)
+    _, err = ctrl.communicate(timeout=rt.timeout(20))
     assert ctrl.returncode == EXIT_FAULT, err
     summary = json.loads(out.read_text())
     assert summary["phase"] == "SAFE"

@@ -317,7 +317,7 @@ def _find(tree: object, key: str) -> float:
     raise KeyError(key)
 
 
-def test_kill_9_of_the_controller_leaves_a_complete_recording(tmp_path: Path) -> None:
+def test_kill_9_of_the_controller_leaves_a_complete_recording(tmp_path: Path, rt) -> None:
     """The recorder is its own process: when the controller's dies (``kill -9``), it is told
     (PR_SET_PDEATHSIG), writes what it has and ends the file with its summary."""
     import signal
@@ -327,12 +327,12 @@ def test_kill_9_of_the_controller_leaves_a_complete_recording(tmp_path: Path) ->
 
     out = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
-        [*DADHIL, "hil", "--quiet", "--duration", "30", "--record", str(out)],
+        [*DADHIL, "hil", "--quiet", "--duration", "30", "--record", str(out), *rt.rate_args],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
     )
     try:
-        deadline = time.monotonic() + 90
+        deadline = time.monotonic() + rt.timeout(90)
         while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 200_000):
             time.sleep(0.1)
         assert out.exists() and out.stat().st_size >= 200_000, "the run never got going"
@@ -341,7 +341,7 @@ def test_kill_9_of_the_controller_leaves_a_complete_recording(tmp_path: Path) ->
     finally:
         if proc.poll() is None:
             proc.kill()
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + rt.timeout(30)
     summary = None
     while summary is None and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -357,7 +357,7 @@ def test_kill_9_of_the_controller_leaves_a_complete_recording(tmp_path: Path) ->
 
 @pytest.mark.parametrize(("args", "expected"), [((), True), (("--adapter", "slcan"), False)])
 def test_a_realtime_hil_tells_the_emulators_skipped_periods_by_bus_time(
-    tmp_path: Path, args: tuple[str, ...], expected: bool
+    tmp_path: Path, args: tuple[str, ...], expected: bool, rt
 ) -> None:
     """In realtime ``dadhil hil`` knows its encoder is the emulator, whose frames carry its
     send times on the private bus: the recorded supervisor options say it places the
@@ -365,7 +365,7 @@ def test_a_realtime_hil_tells_the_emulators_skipped_periods_by_bus_time(
     mcap, out = tmp_path / "rt.mcap", tmp_path / "rt.json"
     res = dadhil(
         "hil", "--quiet", "--duration", "0.5", "--encoder-timeout-ms", "45",
-        "--record", str(mcap), "--json", str(out), *args,
+        "--record", str(mcap), "--json", str(out), *rt.rate_args, *args,
     )  # fmt: skip
     assert res.returncode in (0, 1), res.stderr  # 1: a host stall beyond the watchdog
     with mcap.open("rb") as f:

@@ -127,8 +127,15 @@ class Run:
         return "\n".join(parts)
 
 
+VM_TIMEOUT_S = 900.0
+"""The whole VM run on a host of the timeouts' reference speed (tests/conftest.py);
+a slower host stretches it in proportion to its calibrated factor."""
+
+
 @pytest.fixture(scope="module")
-def vm_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
+def vm_run(
+    tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest, host_plan: Any
+) -> Run:
     if shutil.which("qemu-system-x86_64") is None:
         pytest.skip("qemu-system-x86_64 not installed (apt-get install qemu-system-x86)")
     vm = _load_vm()
@@ -139,19 +146,29 @@ def vm_run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     if shutil.which("candump") is None or shutil.which("cansend") is None:
         pytest.skip("can-utils not installed (apt-get install can-utils)")
     out = tmp_path_factory.mktemp("vm")
+    plan = host_plan
+    timeout = plan.timeout(VM_TIMEOUT_S)
     result = vm.run_in_vm(
         ["sh", "tools/vm/socketcan-check.sh", sys.executable, str(DURATION_S), *_foreign()],
-        timeout=900.0,
+        timeout=timeout,
         out_dir=out,
         cwd=REPO,
     )
     run = Run(result)
-    print(
-        f"\nVM run: {result.wall_s:.1f} s wall (boot included), guest script "
-        f"{result.cmd_s if result.cmd_s is None else round(result.cmd_s, 1)} s; "
-        f"steps: {run.text('times').strip()!r}"
-    )
-    assert not result.timed_out, run.diagnostics()
+    boot = "?" if result.boot_s is None else f"{result.boot_s:.1f} s"
+    script = "?" if result.cmd_s is None else f"{result.cmd_s:.1f} s"
+    report = request.config.pluginmanager.get_plugin("terminalreporter")
+    lines = [
+        f"VM run: boot {boot}, guest script {script}, {result.wall_s:.1f} s in all "
+        f"(timeout {timeout:.0f} s: {VM_TIMEOUT_S:.0f} s x {plan.scale:.2f} for this host)",
+        *(f"  {t:7.1f} s  {line}" for t, line in result.steps),
+    ]
+    for line in lines:
+        if report is not None:
+            report.write_line(line)
+        else:
+            print(line)
+    assert not result.timed_out, f"{result.last_step()}; {run.diagnostics()}"
     assert result.returncode == 0, run.diagnostics()
     return run
 

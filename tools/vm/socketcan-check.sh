@@ -27,7 +27,11 @@ FLOOD_ID=${4:-555}
 FLOOD_GAP_MS=${5:-2}
 OUT=${VM_OUT:?run me through tools/vm/run-in-vm.sh}
 t0=$(date +%s.%N)
-stamp() { echo "$1 $(echo "$(date +%s.%N) - $t0" | bc 2>/dev/null || date +%s.%N)" >> "$OUT/times"; }
+stamp() {
+    echo "$1 $(echo "$(date +%s.%N) - $t0" | bc 2>/dev/null || date +%s.%N)" >> "$OUT/times"
+    # the host dates it as it appears (tools/vm/vm.py): a stalled step is named
+    echo "vm-step: $1" > /dev/console 2>/dev/null || true
+}
 
 # A large receive buffer (root: SO_RCVBUFFORCE): under the flood the slow guest can stall
 # candump for longer than the default buffer lasts; -d logs any drop as a DROPCOUNT line.

@@ -53,8 +53,11 @@ Limits:
   ``/lib/modules/<version>`` (Debian: ``qemu-system-x86 linux-image-amd64``),
   ``busybox-static``; can-utils on the host are visible in the guest.
 - The whole VM run has a timeout (``--timeout``, default 600 s); on timeout the
-  VM is killed and the exit status is 124. The kernel console is in
-  ``console.log`` in the run directory.
+  VM is killed and the exit status is 124, and the error names the last step
+  reached. The kernel console (its messages at ``loglevel=5``, then a
+  ``vm-init:`` / ``vm-stage2:`` line per step of the init, and whatever the
+  command writes to ``/dev/console``) is in ``console.log`` in the run directory;
+  the host dates each step line as it appears (``VmResult.steps``, ``boot_s``).
 
 Usage::
 
@@ -76,6 +79,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -88,12 +92,15 @@ BOOT_MODULES = ("virtio_pci", "9pnet_virtio", "9p", "overlay")
 INIT = r"""#!/bin/busybox sh
 /bin/busybox --install -s /bin
 export PATH=/bin
+echo "vm-init: started"
 mount -t proc proc /proc
 mount -t sysfs sysfs /sys
 mount -t devtmpfs devtmpfs /dev
+echo "vm-init: loading modules"
 for m in $(cat /modules/order); do
     insmod /modules/$m || echo "vm-init: insmod $m failed"
 done
+echo "vm-init: mounting the host's root"
 mkdir -p /lower /rw /newroot
 i=0
 until mount -t 9p -o trans=virtio,version=9p2000.L,ro,msize=262144 hostroot /lower; do
@@ -104,6 +111,7 @@ mount -t tmpfs -o size=512m tmpfs /rw
 mkdir -p /rw/upper /rw/work
 mount -t overlay overlay -o lowerdir=/lower,upperdir=/rw/upper,workdir=/rw/work /newroot \
     || { echo "vm-init: overlay failed"; echo o > /proc/sysrq-trigger; }
+echo "vm-init: mounting the run directory"
 mkdir -p /newroot/vmout
 mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144 out /newroot/vmout \
     || { echo "vm-init: cannot mount out"; echo o > /proc/sysrq-trigger; }
@@ -111,6 +119,7 @@ mkdir -p /newroot/vmcache
 mount -t 9p -o trans=virtio,version=9p2000.L,msize=262144 cache /newroot/vmcache \
     || echo "vm-init: cannot mount cache (going on without it)"
 umount /proc /sys /dev 2>/dev/null
+echo "vm-init: switch_root"
 exec switch_root /newroot /bin/sh /vmout/stage2.sh
 """
 
@@ -126,11 +135,13 @@ mount -t tmpfs tmpfs /dev/shm
 # No tmpfs over /tmp: the overlay root is writable already, and a checkout (or the
 # caller's working directory) may live under the host's /tmp.
 mount -t tmpfs tmpfs /run
+echo "vm-stage2: mounted /proc /sys /dev /run"
 echo 1 > /proc/sys/kernel/sysrq
 ip link set lo up
 {
     modprobe vcan && ip link add dev vcan0 type vcan && ip link set up vcan0
 } > /vmout/setup.log 2>&1 || echo "vm: vcan setup failed" >> /vmout/setup.log
+echo "vm-stage2: vcan0 set up"
 date +%s.%N > /vmout/t_start
 export PATH=@PATH@ HOME=@HOME@ VM_OUT=/vmout LANG=C.UTF-8 TERM=dumb
 # numba's cache is per CPU model: the host's does not fit the emulated CPU, so the
@@ -139,8 +150,10 @@ if mountpoint -q /vmcache; then
     mkdir -p /vmcache/numba && export NUMBA_CACHE_DIR=/vmcache/numba
 fi
 @VENV@
+echo "vm-stage2: command starts"
 cd @CWD@ && sh /vmout/cmd.sh > /vmout/stdout 2> /vmout/stderr < /dev/null
 echo $? > /vmout/rc.tmp
+echo "vm-stage2: command done, exit $(cat /vmout/rc.tmp)"
 date +%s.%N > /vmout/t_end
 sync
 mv /vmout/rc.tmp /vmout/rc
@@ -163,6 +176,70 @@ class VmResult:
     wall_s: float  # QEMU start to exit, boot included
     cmd_s: float | None  # the command alone, guest clock
     timed_out: bool
+    # (host seconds since QEMU started, console line) of the kernel's first line and
+    # of each step of the init, stage 2 and the command (lines starting "vm-")
+    steps: list[tuple[float, str]] = dataclasses.field(default_factory=list)
+
+    @property
+    def boot_s(self) -> float | None:
+        """QEMU start to the command's start (kernel, init, mounts, vcan0)."""
+        return next((t for t, line in self.steps if line == COMMAND_STARTS), None)
+
+    def last_step(self) -> str:
+        return last_step(self.steps)
+
+
+def last_step(steps: list[tuple[float, str]]) -> str:
+    """The step a run reached last, for an error message."""
+    if not steps:
+        return "no step reached (not even the kernel's first console line)"
+    t, line = steps[-1]
+    return f"last step {line!r} at {t:.1f} s"
+
+
+COMMAND_STARTS = "vm-stage2: command starts"
+
+
+class ConsoleWatch:
+    """Follows the console log from a thread and dates each step line as it appears."""
+
+    def __init__(self, path: Path, t0: float) -> None:
+        self.path = path
+        self.t0 = t0
+        self.steps: list[tuple[float, str]] = []
+        self._seen = 0
+        self._kernel = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _poll(self) -> None:
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self._seen)
+                chunk = f.read()
+        except OSError:
+            return
+        cut = chunk.rfind(b"\n") + 1
+        self._seen += cut
+        now = time.monotonic() - self.t0
+        for raw in chunk[:cut].splitlines():
+            line = raw.decode(errors="replace").strip()
+            if not self._kernel and line:
+                self._kernel = True
+                self.steps.append((now, f"kernel: {line[:80]}"))
+            if line.startswith("vm-"):
+                self.steps.append((now, line))
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.1):
+            self._poll()
+
+    def stop(self) -> list[tuple[float, str]]:
+        self._stop.set()
+        self._thread.join()
+        self._poll()
+        return self.steps
 
 
 def find_kernel() -> tuple[Path, str]:
@@ -333,7 +410,8 @@ def run_in_vm(
         "-nic", "none",
         "-kernel", str(image),
         "-initrd", str(initramfs),
-        "-append", "console=ttyS0 quiet loglevel=3 panic=-1 rdinit=/init",
+        # The kernel's messages on the console: a slow boot shows how far it got.
+        "-append", "console=ttyS0 loglevel=5 panic=-1 rdinit=/init",
         "-virtfs", f"local,path=/,mount_tag=hostroot,{share},readonly=on",
         "-virtfs", f"local,path={out},mount_tag=out,{share}",
         "-virtfs", f"local,path={guest_cache},mount_tag=cache,{share}",
@@ -343,6 +421,8 @@ def run_in_vm(
     ]  # fmt: skip
     t0 = time.monotonic()
     timed_out = False
+    (out / "console.log").unlink(missing_ok=True)
+    watch = ConsoleWatch(out / "console.log", t0)
     proc = subprocess.Popen(
         qemu, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
     )
@@ -353,6 +433,7 @@ def run_in_vm(
         proc.kill()
         _, qerr = proc.communicate()
     wall = time.monotonic() - t0
+    steps = watch.stop()
 
     def read(name: str) -> str:
         p = out / name
@@ -362,7 +443,10 @@ def run_in_vm(
     stderr = read("stderr")
     if timed_out:
         rc = 124
-        stderr += f"\nvm: timed out after {timeout:.0f} s (console: {out / 'console.log'})\n"
+        stderr += (
+            f"\nvm: timed out after {timeout:.0f} s, {last_step(steps)} "
+            f"(console: {out / 'console.log'})\n"
+        )
     elif rc_text.isdigit():
         rc = int(rc_text)
     else:
@@ -377,7 +461,7 @@ def run_in_vm(
     cmd_s = None
     with contextlib.suppress(ValueError):
         cmd_s = float(read("t_end")) - float(read("t_start"))
-    return VmResult(rc, read("stdout"), stderr, out, wall, cmd_s, timed_out)
+    return VmResult(rc, read("stdout"), stderr, out, wall, cmd_s, timed_out, steps)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -403,8 +487,10 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout.write(result.stdout)
     sys.stderr.write(result.stderr)
     cmd_s = f"{result.cmd_s:.1f} s" if result.cmd_s is not None else "?"
+    boot_s = f"{result.boot_s:.1f} s" if result.boot_s is not None else "?"
     print(
-        f"run-in-vm: exit {result.returncode}, VM {result.wall_s:.1f} s, command {cmd_s}",
+        f"run-in-vm: exit {result.returncode}, VM {result.wall_s:.1f} s, boot {boot_s}, "
+        f"command {cmd_s}",
         file=sys.stderr,
     )
     if args.keep:

@@ -692,9 +692,25 @@ def judge_passive(
 
     ``channel``: the SocketCAN interface the ``cansend`` advice names.
     """
-    cycle = codec.cycle_time_s("ENC_POS")
-    assert cycle is not None  # cyclic by the DBC contract
-    items = [judge_rate("ENC_POS", obs.counts.get("ENC_POS", 0), obs.window_s, cycle, obs.bitrate)]
+    # The encoder sends at the loop rate (the DBC's cycle time is its nominal 1 kHz).
+    count = obs.counts.get("ENC_POS", 0)
+    cycle = scenario.period_s
+    nominal = codec.cycle_time_s("ENC_POS")
+    assert nominal is not None  # cyclic by the DBC contract
+    if abs(cycle - nominal) < 1e-9:
+        items = [judge_rate("ENC_POS", count, obs.window_s, cycle, obs.bitrate)]
+    else:
+        items = [
+            judge_rate(
+                "ENC_POS",
+                count,
+                obs.window_s,
+                cycle,
+                obs.bitrate,
+                reference="loop",
+                setting="the encoder's rate against loop.rate_hz",
+            )
+        ]
     if obs.profile == "odrive":
         for k, axis in sorted(obs.axes.items()):
             items.append(judge_axis_link(k, axis, obs.window_s, obs.bitrate))
@@ -1340,8 +1356,8 @@ class _Jog:
         before = self.hold(0.15, sign1, lambda _t: 0.0)
         push = 0.5 * self.lim.torque_nm
         during = self.hold(0.3, sign1, lambda t: push * min(1.0, t / 0.03))
-        base = statistics.fmean(r.theta for r in before[-100:])
-        moved = statistics.fmean(r.theta for r in during[-100:]) - base
+        base = statistics.fmean(r.theta for r in _tail(before, 0.1))
+        moved = statistics.fmean(r.theta for r in _tail(during, 0.1)) - base
         self.r.moved[2] = moved
         self.hold(0.3, sign1, lambda _t: None)
 
@@ -1351,7 +1367,7 @@ class _Jog:
             held = self.dual_hold(0.8, self.sc.controller.bias_nm)
             # Where the load would have gone without the step: a line through the
             # hold's last 30 ms (its residual motion), plus free fall below.
-            tail = held[-30:]
+            tail = _tail(held, 0.03)
             slope, theta_h = np.polyfit(
                 [r.t - tail[-1].t for r in tail], [r.theta for r in tail], 1
             )
@@ -1392,12 +1408,20 @@ class _Jog:
         bias = self.sc.controller.bias_nm
         count_rad = TWO_PI / self.s.cpr
         for b in (bias, bias / 2, bias / 4, bias / 8):
-            angles = [r.theta for r in self.dual_hold(0.8, b)[-300:]]
+            angles = [r.theta for r in _tail(self.dual_hold(0.8, b), 0.3)]
             self.r.preload_holds[b] = still(angles, count_rad)
             self.r.preload_stats[f"{b:g}"] = (
                 statistics.fmean(angles) - self.theta0 if angles else math.nan,
                 statistics.pstdev(angles) / count_rad if len(angles) > 1 else math.nan,
             )
+
+
+def _tail(readings: list[_Reading], seconds: float) -> list[_Reading]:
+    """The readings of the last ``seconds`` (bus time): the same window at any loop rate."""
+    if not readings:
+        return readings
+    start = readings[-1].t - seconds
+    return [r for r in readings if r.t > start]
 
 
 def run_jog(
@@ -1492,7 +1516,7 @@ def to_json(items: Sequence[Item], verdict: Verdict, extra: dict[str, Any]) -> d
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario).with_rate_option(args.rate)
     if args.profile is not None:
         scenario = scenario.with_drive(profile=args.profile)
     limits = None
@@ -1566,6 +1590,12 @@ def add_check_command(subparsers: argparse._SubParsersAction) -> None:
         choices=("dadhil", "odrive"),
         help="the drives' protocol: dadhil (our DBC, E2E) or odrive (CAN Simple 0.6 at the "
         "scenario's drive.odrive_node1/2); default: the scenario's [drive] profile",
+    )
+    p.add_argument(
+        "--rate",
+        type=number(0, lo_open=True),
+        metavar="HZ",
+        help="the rig's loop rate, Hz: the encoder's rate and the jog's (default: the scenario's)",
     )
     p.add_argument(
         "--listen-s",

@@ -287,12 +287,7 @@ def _run_scenario(args: argparse.Namespace) -> Scenario:
             if exc.key == "drive.torque_limit_nm":
                 raise exc.as_option("--torque-limit") from None
             raise ConfigError(f"--torque-limit {args.torque_limit:g}: {exc}") from None
-    try:
-        return scenario.with_loop(rate_hz=args.rate)
-    except ConfigError as exc:
-        if exc.key == "loop.rate_hz":
-            raise exc.as_option("--rate") from None
-        raise ConfigError(f"--rate {args.rate:g}: {exc}") from None
+    return scenario.with_rate_option(args.rate)
 
 
 def _controller_bus_kwargs(args: argparse.Namespace) -> dict[str, Any]:
