@@ -720,10 +720,10 @@ def judge_passive(
             items.append(judge_estimates(k, axis, obs.window_s, obs.bitrate, period))
     else:
         for name in ("DRV1_STATUS", "DRV2_STATUS"):
-            cycle = codec.cycle_time_s(name)
-            assert cycle is not None
+            status_cycle = codec.cycle_time_s(name)
+            assert status_cycle is not None
             count = obs.counts.get(name, 0)
-            items.append(judge_rate(name, count, obs.window_s, cycle, obs.bitrate))
+            items.append(judge_rate(name, count, obs.window_s, status_cycle, obs.bitrate))
     commands = sum(a.commands for a in obs.axes.values())
     items.append(judge_other_controller(obs.heartbeat_states, commands))
     items.append(judge_e2e(obs.rejected))  # the DBC's frames (ENC_POS in both profiles)
