@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Run CMD on a deliberately slowed host: tools/slow-host.sh [--factor F] CMD...
+# Run CMD on a deliberately slowed host:
+#   tools/slow-host.sh [--factor F | --host-factor H] CMD...
 #
 # So that anyone can reproduce, on a fast machine, what a Pi-class host does to the
 # realtime nodes and the tests (issue 17): CMD and every process it starts get 1/F of
@@ -12,20 +13,33 @@
 # most 1 ms at a time before it waits. It prints which it used and the effective
 # slow-down, measured with the loop `for i in range(10**7): s += i` (wall time, before
 # and under the limit), and the host factor against 0.6 s, that loop on a fast host.
+# --factor F slows this host F times (default 4). --host-factor H slows it to H times
+# the fast host (a Raspberry Pi 4 is about 6) however fast it is today: F = H / this
+# host's factor, and no limit at all when the host is that slow already.
 # Needs root for the cgroups (as CI and this sandbox run); SCHED_FIFO is not
 # permitted inside the v1 group (its rt_runtime is 0): the nodes say so and run at
 # normal priority. Exit status: CMD's.
 set -euo pipefail
+usage="usage: tools/slow-host.sh [--factor F | --host-factor H] CMD..."
 factor=4
-if [ "${1:-}" = "--factor" ]; then
-    factor=$2
+target=""
+case "${1:-}" in
+--factor | --host-factor)
+    [ $# -ge 2 ] || { echo "slow-host: $1 needs a number; $usage" >&2; exit 2; }
+    if [ "$1" = --factor ]; then factor=$2; else target=$2; fi
     shift 2
-fi
+    ;;
+esac
 if [ $# -eq 0 ]; then
-    echo "usage: tools/slow-host.sh [--factor F] CMD..." >&2
+    echo "$usage" >&2
     exit 2
 fi
-if ! awk -v f="$factor" 'BEGIN { exit !(f >= 1 && f <= 50) }'; then
+in_range() { awk -v f="$1" -v lo="$2" -v hi="$3" 'BEGIN { exit !(f + 0 == f && f >= lo && f <= hi) }'; }
+if [ -n "$target" ] && ! in_range "$target" 1 200; then
+    echo "slow-host: --host-factor $target: expected a number from 1 to 200" >&2
+    exit 2
+fi
+if ! in_range "$factor" 1 50; then
     echo "slow-host: --factor $factor: expected a number from 1 to 50" >&2
     exit 2
 fi
@@ -38,9 +52,12 @@ exec("s = 0\nfor i in range(10**7):\n    s += i\n", {})
 print(f"{time.perf_counter() - t:.2f}")
 EOF
 }
+run() {
+    local status=0
+    "$@" || status=$?
+    exit $status
+}
 
-period_us=$(awk -v f="$factor" 'BEGIN { printf "%d", f * 1000 }')
-quota_us=1000
 group=""
 spinners=()
 cleanup() {
@@ -54,6 +71,17 @@ cleanup() {
 trap cleanup EXIT
 
 before=$(loop_s)
+if [ -n "$target" ]; then
+    factor=$(awk -v h="$target" -v b="$before" 'BEGIN { printf "%.3f", h * 0.6 / b }')
+    if awk -v f="$factor" 'BEGIN { exit !(f < 1.05) }'; then
+        awk -v b="$before" -v h="$target" 'BEGIN {
+            printf "slow-host: this host is at factor %.1fx already (10^7-loop %.2f s), not faster than %gx: no limit\n",
+                b / 0.6, b, h }' >&2
+        run "$@"
+    fi
+fi
+quota_us=1000
+period_us=$(awk -v f="$factor" 'BEGIN { printf "%d", f * 1000 }')
 v2=/sys/fs/cgroup
 v1=/sys/fs/cgroup/cpu
 if grep -qw cpu "$v2/cgroup.controllers" 2>/dev/null && [ -w "$v2" ] &&
@@ -85,6 +113,4 @@ after=$(loop_s)
 awk -v b="$before" -v a="$after" -v how="$how" 'BEGIN {
     printf "slow-host: %s; 10^7-loop %.2f s -> %.2f s: slow-down %.1fx, host factor %.1fx (0.6 s on a fast host)\n",
         how, b, a, a / b, a / 0.6 }' >&2
-status=0
-"$@" || status=$?
-exit $status
+run "$@"

@@ -26,4 +26,8 @@ if [ ${#need[@]} -gt 0 ]; then
         echo "warning: not root, cannot install ${need[*]}; the VM tests will skip"
     fi
 fi
-.venv/bin/pytest -q -rs -m vm tests/vm "$@"
+# Byte-compile the project once on the host: the guest reads the checkout read-only
+# over 9p, and Python at TCG speed would compile every module again in every boot.
+.venv/bin/python -m compileall -q src firmware_sim tools/vm >/dev/null
+# --durations=0: each test's time (the boot and its steps are in the fixture's lines).
+.venv/bin/pytest -q -rs -m vm --durations=0 tests/vm "$@"

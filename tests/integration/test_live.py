@@ -482,7 +482,7 @@ def test_frame_cdr_is_the_mcap_payload_and_decodes_as_can_msgs_frame(
     assert bytes(f.data) == bytes(msg.data).ljust(8, b"\0")
 
 
-def test_dadhil_hil_foxglove_serves_the_running_controller_to_a_websocket_client() -> None:
+def test_dadhil_hil_foxglove_serves_the_running_controller_to_a_websocket_client(rt) -> None:
     """End to end: ``dadhil hil --foxglove 127.0.0.1:0`` (a process), a WebSocket client
     that subscribes to the controller's topic and receives its cycles live."""
     import re
@@ -491,13 +491,13 @@ def test_dadhil_hil_foxglove_serves_the_running_controller_to_a_websocket_client
 
     proc = subprocess.Popen(
         [sys.executable, "-m", "dadhil", "hil", "--quiet", "--duration", "8",
-         "--foxglove", "127.0.0.1:0"],
+         "--foxglove", "127.0.0.1:0", *rt.rate_args],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     try:
         assert proc.stderr is not None
         port = None
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + rt.timeout(60)
         while port is None and time.monotonic() < deadline:
             line = proc.stderr.readline()
             if not line:
@@ -527,5 +527,6 @@ def test_dadhil_hil_foxglove_serves_the_running_controller_to_a_websocket_client
         proc.wait(timeout=60)
     assert len(records) == 20  # or this test checks nothing
     ks = [r["k"] for r in records]
-    assert ks == sorted(ks) and ks[-1] - ks[0] >= 19 * 15  # decimated to ~50 Hz of a 1 kHz loop
+    # Decimated to ~50 Hz of log time: 19 windows span about 19 x rate / 50 cycles.
+    assert ks == sorted(ks) and ks[-1] - ks[0] >= 19 * 0.75 * rt.rate_hz / 50
     assert set(CONTROLLER_SCHEMA["required"]) <= set(records[0])
