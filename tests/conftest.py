@@ -116,5 +116,10 @@ def pytest_terminal_summary(
     plan = realtime_plan(config)
     terminalreporter.section("realtime tests below 1 kHz")
     terminalreporter.write_line(f"why: {plan.reason}")
+    if not config.stash[_CALIBRATION].choice.held and _FORCED not in config.stash:
+        terminalreporter.write_line(
+            f"this host holds not even {plan.rate_hz:g} Hz with margin: a failure of a "
+            "wall-clock window here may be the host's (see the calibration in the header)"
+        )
     for nodeid, rate in below:
         terminalreporter.write_line(f"{rate:g} Hz  {nodeid}")

@@ -57,15 +57,21 @@ def bus(tmp_path: Path):
         procs.append(p)
         return p
 
-    yield listener, start
+    def stop() -> None:
+        """End every process started so far (a retried attempt starts on a quiet bus)."""
+        while procs:
+            p = procs.pop()
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+
+    yield listener, start, stop
+    stop()
     listener.shutdown()
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
 
 
 def _start_pair(start, out: Path, rt) -> tuple[subprocess.Popen[str], subprocess.Popen[str]]:
@@ -121,11 +127,14 @@ def _heartbeats_until(
 
 
 def test_a_killed_controller_leaves_both_axes_idle_by_their_watchdog(bus, tmp_path, rt):
-    listener, start = bus
-    _emu, ctrl = _start_pair(start, tmp_path / "run.json", rt)
-    _wait_running(listener, ctrl, rt)
-    ctrl.kill()
-    beats = _heartbeats_until(listener, 1.0)
+    listener, start, stop = bus
+    try:
+        _emu, ctrl = _start_pair(start, tmp_path / "run.json", rt)
+        _wait_running(listener, ctrl, rt)
+        ctrl.kill()
+        beats = _heartbeats_until(listener, 1.0)
+    finally:
+        stop()
     for node in NODES:
         tripped = [
             (t, hb) for t, hb in ((t, hb) for t, n, hb in beats if n == node)
@@ -142,24 +151,27 @@ def test_a_killed_controller_leaves_both_axes_idle_by_their_watchdog(bus, tmp_pa
 
 
 def test_an_axis_error_while_running_ends_the_controller_safe(bus, tmp_path, rt):
-    listener, start = bus
+    listener, start, stop = bus
     out = tmp_path / "run.json"
-    _emu, ctrl = _start_pair(start, out, rt)
-    _wait_running(listener, ctrl, rt)
-    # An operator's tool sends the ODrive's own Estop to drive 2's node.
-    listener.send(
-        can.Message(
-            arbitration_id=od.frame_id(NODES[1], OdriveCmd.ESTOP),
-            data=od.estop(),
-            is_extended_id=False,
+    try:
+        _emu, ctrl = _start_pair(start, out, rt)
+        _wait_running(listener, ctrl, rt)
+        # An operator's tool sends the ODrive's own Estop to drive 2's node.
+        listener.send(
+            can.Message(
+                arbitration_id=od.frame_id(NODES[1], OdriveCmd.ESTOP),
+                data=od.estop(),
+                is_extended_id=False,
+            )
         )
-    )
-    _, err = ctrl.communicate(timeout=rt.timeout(20))
+        _, err = ctrl.communicate(timeout=rt.timeout(20))
+        # Both axes IDLE afterwards: drive 2 by its latched error, drive 1 by the controller.
+        last = {n: hb for _t, n, hb in _heartbeats_until(listener, 0.35)}
+    finally:
+        stop()
     assert ctrl.returncode == EXIT_FAULT, err
     summary = json.loads(out.read_text())
     assert summary["phase"] == "SAFE"
     assert "DRV2" in summary["cause"] and "ESTOP_REQUESTED" in summary["cause"], summary["cause"]
-    # Both axes IDLE afterwards: drive 2 by its latched error, drive 1 by the controller.
-    last = {n: hb for _t, n, hb in _heartbeats_until(listener, 0.35)}
     assert set(last) == set(NODES)
     assert all(hb.axis_state is AxisState.IDLE for hb in last.values()), last

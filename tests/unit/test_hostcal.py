@@ -25,11 +25,11 @@ def test_a_fast_host_holds_1_khz():
 
 
 def test_a_slow_emulator_halves_the_rate_and_says_why():
-    # The emulator's median cycle above a quarter of 1 ms, under a quarter of 2 ms.
+    # The emulator's median cycle above a fifth of 1 ms, under a fifth of 2 ms.
     choice = choose_rate(cost(300, 500), cost(100), wake_p99_us=100)
     assert choice.rate_hz == 500.0 and choice.held
     (why,) = choice.reasons
-    assert why.startswith("1000 Hz: emulator cycle p50 300 us > 25% of 1000 us")
+    assert why.startswith("1000 Hz: emulator cycle p50 300 us > 20% of 1000 us")
     assert "controller" not in why
 
 

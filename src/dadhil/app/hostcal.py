@@ -50,7 +50,7 @@ RATES_HZ = (1000.0, 500.0, 250.0)
 LOOP_N = 10**6
 REFERENCE_LOOP_S = 0.06
 """Wall time of :data:`LOOP_N` additions on a fast host here (10**7 in 0.6 s)."""
-CYCLE_SHARE = 0.25
+CYCLE_SHARE = 0.2
 """A node holds a rate when its median cycle is at most this share of the period:
 the real shell costs 2-3x its core's cycle, and the two nodes share the host with
 whatever else runs (a test runner, a recorder)."""
