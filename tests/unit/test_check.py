@@ -168,10 +168,12 @@ def _listen_odrive(frames: list[can.Message], window_s: float = 1.0):
     return tally.observation(window_s)
 
 
-def _odrive_rig_frames(error1: int = 0, state2: int = AxisState.IDLE) -> list[can.Message]:
+def _odrive_rig_frames(
+    error1: int = 0, state2: int = AxisState.IDLE, enc_hz: int = 1000
+) -> list[can.Message]:
     """One second of a rig: ENC_POS at 1 kHz, both axes' Heartbeat at 10 Hz, estimates 100 Hz."""
     enc = CODEC.encoder("ENC_POS", saturate=True)
-    out = [_msg(enc.frame_id, enc.pack(1000 + k % 2, 0.0, 0)) for k in range(1000)]
+    out = [_msg(enc.frame_id, enc.pack(1000 + k % 2, 0.0, 0)) for k in range(enc_hz)]
     for node, err, st in ((1, error1, AxisState.IDLE), (2, 0, state2)):
         beat = od.heartbeat(err, st)
         out += [_msg(od.frame_id(node, OdriveCmd.HEARTBEAT), beat) for _ in range(10)]
@@ -191,6 +193,19 @@ def test_passive_odrive_rig_passes_in_odrive_terms() -> None:
     assert items["DRV2 encoder estimates"].verdict is Verdict.PASS
     assert items["E2E"].verdict is Verdict.PASS  # ENC_POS, still E2E protected
     assert items["other controller"].verdict is Verdict.PASS
+
+
+def test_the_encoder_is_judged_against_the_loop_rate() -> None:
+    """A rig run at 250 Hz (``--rate 250``) sends ENC_POS at 250 Hz: that passes against
+    the loop rate, and the DBC's nominal 1 kHz would be a FAIL at that rate."""
+    frames, quarter = _odrive_rig_frames(), _odrive_rig_frames(enc_hz=250)
+    slow = ODRIVE.with_rate_option(250)
+    item = {i.name: i for i in judge_passive(_listen_odrive(quarter), CODEC, slow)}["ENC_POS"]
+    assert item.verdict is Verdict.PASS and item.value == "250.0 Hz (loop 250 Hz)", item
+    at_1k = {i.name: i for i in judge_passive(_listen_odrive(quarter), CODEC, ODRIVE)}["ENC_POS"]
+    assert at_1k.verdict is Verdict.FAIL and "(DBC 1000 Hz)" in at_1k.value
+    fast = {i.name: i for i in judge_passive(_listen_odrive(frames), CODEC, slow)}["ENC_POS"]
+    assert fast.verdict is Verdict.FAIL and "400% of its loop rate" in fast.advice
 
 
 def test_passive_odrive_axis_error_names_its_flags_and_the_reset() -> None:

@@ -155,3 +155,13 @@ def test_a_bad_design_table_is_one_error_naming_the_key(tmp_path, text, needle):
     f.write_text('base = "paper"\n' + text)
     with pytest.raises(ConfigError, match=re.escape(needle)):
         load_scenario(str(f))
+
+
+def test_a_rate_option_is_told_as_the_option() -> None:
+    paper = load_scenario("paper")
+    assert paper.with_rate_option(None) is paper
+    assert paper.with_rate_option(500).period_s == pytest.approx(0.002)
+    with pytest.raises(ConfigError, match=r"^--rate 5.0: out of range, allowed \[10, 20000\]$"):
+        paper.with_rate_option(5)
+    with pytest.raises(ConfigError, match=r"^--rate 3000: .*not a whole number of plant steps"):
+        paper.with_rate_option(3000)
