@@ -260,11 +260,14 @@ def _lockstep(
             for f in rig.step_period():
                 send(emu_bus, f.frame_id, f.data)
 
+    # As the lockstep emulator starts: the controller's first frame (its INIT
+    # heartbeat), then the frames of period 0.
     for frame in sup.start(0.0).frames:
         send(ctl_bus, frame.frame_id, frame.data)
-    emulator_turn_first = emu_bus.recv(1.0)
-    if emulator_turn_first is not None:
-        rig.receive(emulator_turn_first.arbitration_id, emulator_turn_first.data)
+    first = emu_bus.recv(1.0)
+    if first is None:
+        raise RuntimeError("the calibration's bus lost the controller's first frame")
+    rig.receive(first.arbitration_id, first.data)
     for f in rig.boundary():
         send(emu_bus, f.frame_id, f.data)
     n = max(1, round(seconds / period))
