@@ -76,12 +76,23 @@ def pytest_configure(config: pytest.Config) -> None:
         config.stash[_FORCED] = forced
 
 
-def pytest_report_header(config: pytest.Config) -> str:
+def _header(config: pytest.Config) -> str:
     cal = config.stash[_CALIBRATION]
     line = f"dadhil host calibration: {cal.header()}"
     if _FORCED in config.stash:
         line += f"; forced by DADHIL_TEST_RATE_HZ: {config.stash[_FORCED]:g} Hz"
     return line
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    return _header(config)
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    # -q (tools/test.sh) hides the report header: the calibration is printed all the same.
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None and reporter.verbosity < 0:
+        reporter.write_line(_header(session.config))
 
 
 def realtime_plan(config: pytest.Config) -> Realtime:

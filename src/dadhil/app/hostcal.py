@@ -291,24 +291,50 @@ def _lockstep(
     return CycleCost.of(emu[:i, 0], emu[:i, 1]), CycleCost.of(ctl[:i, 0], ctl[:i, 1])
 
 
-def calibrate(seconds: float = 1.0, scenario: Scenario | None = None) -> HostCalibration:
-    """Measure this host (about ``seconds`` plus half a second) and choose its rate."""
+def _best(a: CycleCost, b: CycleCost) -> CycleCost:
+    return CycleCost(
+        min(a.p50_us, b.p50_us), min(a.p99_us, b.p99_us), min(a.cpu_p50_us, b.cpu_p50_us), a.cycles
+    )
+
+
+def calibrate(
+    seconds: float = 1.0, scenario: Scenario | None = None, attempts: int = 2
+) -> HostCalibration:
+    """Measure this host (about ``seconds`` plus half a second) and choose its rate.
+
+    When a measurement does not hold the fastest rate it is taken again, up to
+    ``attempts`` in all, and each figure is the best of them: a stall during one
+    second is the host's weather, a slow CPU its climate, and only the climate
+    should lower the rate of a whole test run.
+    """
     t0 = time.perf_counter()
     codec = Codec.load()
     sc = scenario or load_scenario("paper")
     loop_s, loop_cpu_s = loop_time()
     late = wake_latency()
     emulator, controller = node_cycles(sc, codec, seconds)
-    wake_p99 = float(np.percentile(late, 99) * 1e6)
+    wake = (float(np.percentile(late, 50) * 1e6), float(np.percentile(late, 99) * 1e6))
+    choice = choose_rate(emulator, controller, wake[1])
+    for _ in range(attempts - 1):
+        if choice.rate_hz == RATES_HZ[0]:
+            break
+        again = wake_latency()
+        wake = (
+            min(wake[0], float(np.percentile(again, 50) * 1e6)),
+            min(wake[1], float(np.percentile(again, 99) * 1e6)),
+        )
+        emulator2, controller2 = node_cycles(sc, codec, seconds)
+        emulator, controller = _best(emulator, emulator2), _best(controller, controller2)
+        choice = choose_rate(emulator, controller, wake[1])
     return HostCalibration(
         host_factor=loop_s / REFERENCE_LOOP_S,
         loop_s=loop_s,
         loop_cpu_s=loop_cpu_s,
-        wake_p50_us=float(np.percentile(late, 50) * 1e6),
-        wake_p99_us=wake_p99,
+        wake_p50_us=wake[0],
+        wake_p99_us=wake[1],
         emulator=emulator,
         controller=controller,
-        choice=choose_rate(emulator, controller, wake_p99),
+        choice=choice,
         measured_s=time.perf_counter() - t0,
     )
 
