@@ -18,6 +18,7 @@ printed).
 from __future__ import annotations
 
 import os
+import signal
 from dataclasses import dataclass
 
 import pytest
@@ -69,6 +70,12 @@ def _forced_rate() -> float | None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    # A background job (`bash .ci/run &`) inherits SIGINT ignored, and so would every
+    # process a test starts: a test's Ctrl-C would be lost while the child imports. A
+    # Python handler is reset to the default at exec, so children start as from a
+    # terminal.
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     forced = _forced_rate()
     config.stash[_CALIBRATION] = calibrate()
     config.stash[_BELOW] = []

@@ -528,7 +528,8 @@ def test_realtime_drop_and_bus_silence(bus_dir, rt):
     window = [c for t, c in enc if 0.2 <= t < 0.6]
     gaps = sum(((b - a) & 15) - 1 for a, b in itertools.pairwise(window))
     dropped = emulator.summary["faults_injected"]["dropped"]["ENC_POS"]
-    assert 0.1 * rate <= dropped <= 0.325 * rate  # about 20 % of the 0.4 s window's periods
+    # About 20 % of the 0.4 s window's periods (at 1 kHz: 80 of 400, bounds 40 and 130).
+    assert 0.04 * rate <= dropped <= 0.13 * rate
     assert gaps == pytest.approx(dropped, abs=3)
     quiet = [f for f in client.frames if 0.7 <= f.stamp - t0 < 0.8]
     assert quiet == []
