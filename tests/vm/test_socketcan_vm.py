@@ -157,17 +157,14 @@ def vm_run(
     run = Run(result)
     boot = "?" if result.boot_s is None else f"{result.boot_s:.1f} s"
     script = "?" if result.cmd_s is None else f"{result.cmd_s:.1f} s"
-    report = request.config.pluginmanager.get_plugin("terminalreporter")
     lines = [
         f"VM run: boot {boot}, guest script {script}, {result.wall_s:.1f} s in all "
         f"(timeout {timeout:.0f} s: {VM_TIMEOUT_S:.0f} s x {plan.scale:.2f} for this host)",
         *(f"  {t:7.1f} s  {line}" for t, line in result.steps),
     ]
-    for line in lines:
-        if report is not None:
-            report.write_line(line)
-        else:
-            print(line)
+    capture = request.config.pluginmanager.getplugin("capturemanager")
+    with capture.global_and_fixture_disabled():  # shown whether the tests pass or not
+        print("\n" + "\n".join(lines))
     assert not result.timed_out, f"{result.last_step()}; {run.diagnostics()}"
     assert result.returncode == 0, run.diagnostics()
     return run
