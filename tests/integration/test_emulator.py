@@ -629,13 +629,14 @@ def test_realtime_flood_of_stale_and_forged_drv1_commands_faults_drv1_with_proto
         while not client.enc.empty():  # answer the encoder from now on, not its backlog
             client.enc.get_nowait()
         client.send("CTRL_HEARTBEAT", RUNNING)
-        for k in range(300):
+        per_100ms = round(0.1 * rt.rate_hz)  # periods: the heartbeat's, the phases'
+        for k in range(3 * per_100ms):
             client.next_enc(5)
             good = client.send("DRV1_CMD", 0.05, TORQUE)
             client.send("DRV2_CMD", 0.05, TORQUE)
-            if k % 100 == 0:
+            if k % per_100ms == 0:
                 client.send("CTRL_HEARTBEAT", RUNNING)
-            if k >= 100:  # armed for 100 ms, then the flood
+            if k >= per_100ms:  # armed for 100 ms, then the flood
                 if first_bad is None:
                     first_bad = time.time()
                 client.send_raw("DRV1_CMD", good)  # a replay: stale
@@ -658,7 +659,8 @@ def test_realtime_flood_of_stale_and_forged_drv1_commands_faults_drv1_with_proto
     drv2 = [f.raw()["State"] for f in client.of("DRV2_STATUS") if first_bad < f.stamp <= last]
     assert len(drv2) >= 15 and set(drv2) == {DriveState.ARMED}
     rejected = s["rejected"]["DRV1_CMD"]
-    assert rejected["stale"] >= 190 and rejected["crc"] >= 190  # two per period for 200 ms
+    flood = 2 * per_100ms  # periods: one stale and one forged frame in each
+    assert rejected["stale"] >= 0.95 * flood and rejected["crc"] >= 0.95 * flood
     # The 5th bad frame came within 3 periods of the 1st (bus clock; loose for a busy host).
     assert first_bad is not None
     assert 0.0 < s["realtime"]["epoch_t0"] + trip["t"] - first_bad < 10 * rt.period_s
