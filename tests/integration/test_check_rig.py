@@ -112,8 +112,9 @@ def _run(
         res = _check(base, channel, *args, json_out=out, rt=rt)
     finally:
         _stop(proc)
-    report = json.loads(out.read_text()) if out.exists() else None
-    return res, report
+    # Every verdict, PASS or FAIL, comes with its report: none is the check itself failing.
+    assert out.exists(), f"no report (exit {res.returncode}): {res.stdout}{res.stderr}"
+    return res, json.loads(out.read_text())
 
 
 def _items(report: dict) -> dict[str, dict]:

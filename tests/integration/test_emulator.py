@@ -127,28 +127,49 @@ def scenario_file(base: str, name: str, text: str) -> str:
 
 
 def run_lockstep(
-    base: str, channel: str, periods: int, policy: Callable[[int, Frame, Client], None], *args: str
+    base: str,
+    channel: str,
+    periods: int,
+    policy: Callable[[int, Frame, Client], None],
+    *args: str,
+    wait_s: float = 30.0,
 ) -> tuple[Client, Emulator]:
-    """Answer ENC_POS(k) with ``policy(k, frame, client)`` for ``periods`` periods."""
+    """Answer ENC_POS(k) with ``policy(k, frame, client)`` for ``periods`` periods.
+
+    ``wait_s``: how long one ENC_POS may take (the host's scale applied by the caller).
+    """
     client = Client(base, channel)
     emulator = start(base, channel, "--timing", "lockstep", *args)
+    k = -1
     try:
         # Lockstep starts at the first frame the emulator hears: say hello until it does.
-        give_up = time.monotonic() + 30
+        give_up = time.monotonic() + wait_s
         while client.enc.empty():
             assert time.monotonic() < give_up, "no ENC_POS from the emulator"
             assert emulator.proc.poll() is None, emulator.finish(None).stderr
             client.send("CTRL_HEARTBEAT", INIT)
             time.sleep(0.02)
         for k in range(periods):
-            frame = client.next_enc()
+            frame = client.next_enc(wait_s)
             assert frame.k == k
             policy(k, frame, client)
-        client.next_enc()  # the answer to the last pair
+        k = periods
+        client.next_enc(wait_s)  # the answer to the last pair
         time.sleep(0.05)
+    except queue.Empty:
+        lost = k
+    else:
+        lost = None
     finally:
         emulator.finish()
         client.close()
+    if lost is not None:
+        # A lockstep exchange that lost a frame waits forever: say where, and what each
+        # end counted (a unixcan drop, a rejection), not just that a queue was empty.
+        raise AssertionError(
+            f"no ENC_POS {lost} within {wait_s:.0f} s; client bus: {client.bus.stats}; "
+            f"emulator exit {emulator.returncode}, stderr: {emulator.stderr[-1500:]}"
+        )
     return client, emulator
 
 
@@ -200,11 +221,13 @@ e2e_burst = 1000
 
 
 @pytest.fixture(scope="module")
-def session() -> Iterator[tuple[Client, Emulator, str, str]]:
+def session(host_plan: Any) -> Iterator[tuple[Client, Emulator, str, str]]:
     base = tempfile.mkdtemp(prefix="dht")
     try:
         path = scenario_file(base, "session", SESSION_SCENARIO)
-        client, emulator = run_lockstep(base, "sess", 480, session_policy, "--scenario", path)
+        client, emulator = run_lockstep(
+            base, "sess", 480, session_policy, "--scenario", path, wait_s=host_plan.timeout(30)
+        )
         yield client, emulator, base, "sess"
     finally:
         shutil.rmtree(base, ignore_errors=True)
