@@ -46,6 +46,9 @@ FLOOD_ID = 0x555  # in no DBC message
 # frames/s in the guest) the emulated CPUs slowed the lockstep run so much that the
 # controller's wall-clock arming timeout (10 s) tripped in one run of two.
 FLOOD_GAP_MS = 4.0
+FLOOD_END = (FLOOD_ID, b"END")
+"""socketcan-check.sh's last flood frame, once cangen has stopped: it waits until candump
+logs it (candump drops what is still queued on its socket when it is stopped)."""
 CONTROLLER_IDS = {CODEC.frame_id(n) for n in ("ESTOP", "ENC_POS", "DRV1_STATUS", "DRV2_STATUS")}
 
 
@@ -250,6 +253,8 @@ def test_flood_of_foreign_ids_during_the_run_reaches_the_bus_not_the_controller(
     # and going on after the run's last frame.
     assert len(during) >= 200, (len(flood), len(during))
     assert flood[-1] > last, "the flood stopped before the run was over"
+    # The script's end marker closes the flood: candump logged all of it before its stop.
+    assert frames[flood[-1]] == FLOOD_END, "candump's log does not end the flood with its marker"
     # The controller: kernel filters for exactly its IDs (the kernel's own lists, read
     # during the run), no fallback to software filtering, nothing rejected, no fault.
     filters = _kernel_filters(vm_run.text("rcvlist.txt"))
@@ -258,7 +263,8 @@ def test_flood_of_foreign_ids_during_the_run_reaches_the_bus_not_the_controller(
     assert "software filtering" not in vm_run.text("run.err")
     summary = vm_run.json("run.json")
     assert summary["cause"] is None and not any(summary["rejected"].values())
-    # The emulator has no filters: it read the flood and ignored it, frame for frame.
+    # The emulator has no filters: it read the flood (marker included) and ignored it,
+    # frame for frame.
     emu = EmulatorSummary.from_dict(vm_run.json("emulator.json"))
     assert emu.rig.ignored_frames == len(flood)
 

@@ -92,9 +92,26 @@ kill $FOREIGN 2>/dev/null
 wait $FOREIGN
 if [ -s "$OUT/cangen.pid" ]; then
     kill -INT "$(cat "$OUT/cangen.pid")" 2>/dev/null
-    sleep 0.2
+    i=0
+    while kill -0 "$(cat "$OUT/cangen.pid")" 2>/dev/null && [ $i -lt 100 ]; do
+        i=$((i + 1))
+        sleep 0.1
+    done
     stamp flood_stopped
 fi
+# The flood's end marker (FLOOD_ID, 3 bytes "END"), then wait until candump has logged
+# it: candump flushes each line, so by then it has read every flood frame before it.
+# (SIGINT drops what is still queued on its socket: on a starved guest candump ran
+# seconds behind, and its log lacked the flood's last 1532 frames.) The emulator reads
+# the marker too and counts it as ignored, as it counts the flood.
+cansend vcan0 "$FLOOD_ID#454E44"
+i=0
+until grep -q "$FLOOD_ID#454E44" "$OUT/candump.log" 2>/dev/null || [ $i -gt 1200 ]; do
+    i=$((i + 1))
+    sleep 0.1
+done
+sleep 0.5
+stamp flood_end_logged
 
 kill -TERM $EMU 2>/dev/null
 wait $EMU
