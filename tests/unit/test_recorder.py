@@ -14,13 +14,13 @@ import can
 import pytest
 
 from dadhil.config import load_scenario
-from dadhil.node.loop import CycleLog
 from dadhil.node.recorder import (
     CONTROLLER_TOPIC,
     EVENTS_TOPIC,
     LoopRecorder,
     RecorderError,
 )
+from dadhil.node.records import CycleLog
 from dadhil.node.supervisor import Phase, PhaseChange, Supervisor, SupervisorOptions
 
 SCENARIO = load_scenario("paper")

@@ -323,7 +323,7 @@ def test_lost_encoder_frames_are_coasted_through():
     out = b.tick(dt=3 * T)
     assert out.cycle is not None and out.cycle.k == k0 + 3
     assert out.cycle.counts == COUNTS0
-    assert (b.sup.lost_frames, b.sup.sequence_gaps) == (2, 1)
+    assert (b.sup.reading.lost_frames, b.sup.reading.sequence_gaps) == (2, 1)
     assert b.sup.rx.stats.by_reason()["counter_jump"] == 0
 
 
@@ -337,7 +337,10 @@ def test_counter_jump_beyond_the_limit_is_rejected_but_time_still_counted():
     assert b.sup.rx.stats.by_reason()["counter_jump"] == 1
     assert out.cycle is not None and out.cycle.k == k0 + 6
     assert out.cycle.counts == NO_READING  # a predicted cycle: the reading is not trusted
-    assert (b.sup.lost_frames, b.sup.sequence_gaps) == (5, 1)  # one gap, counted once
+    assert (b.sup.reading.lost_frames, b.sup.reading.sequence_gaps) == (
+        5,
+        1,
+    )  # one gap, counted once
     assert b.tick().cycle.counts == COUNTS0  # type: ignore[union-attr]
 
 
@@ -596,7 +599,7 @@ def test_a_counter_that_wrapped_during_a_stall_is_told_by_bus_time():
     b.t += 18 * T
     out = b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=wall + 18 * T)
     assert out.cycle is not None and out.cycle.k == k0 + 18
-    assert b.sup.lost_frames == 17
+    assert b.sup.reading.lost_frames == 17
 
 
 def test_in_lockstep_the_counter_alone_decides():
@@ -619,7 +622,7 @@ def test_the_running_hot_path_decides_as_the_general_path():
 
             def general(t: float, data: bytes, bus_time: float | None) -> Output:
                 p = sup._begin()
-                out = sup._encoder_frame(t, data, bus_time)
+                out = sup._on_read(t, sup.reading.encoder(t, data, bus_time))
                 return p.output() if out is None else out
 
             sup._running_encoder = general  # type: ignore[method-assign]
@@ -642,11 +645,11 @@ def test_the_running_hot_path_decides_as_the_general_path():
                 break
         state = (
             sup.phase,
-            sup.lost_frames,
-            sup.sequence_gaps,
-            sup.skipped_periods,
+            sup.reading.lost_frames,
+            sup.reading.sequence_gaps,
+            sup.reading.skipped_periods,
             sup._k_run,
-            sup._k_enc,
+            sup.reading.ticks,
             sup.safe,
         )
         return b.outputs[start:], state
@@ -728,7 +731,11 @@ def test_periods_the_encoder_skipped_are_coasted_by_bus_time():
     for bus_time in times:
         b.t += T
         b.sup.on_encoder(b.t, b.rig.encoder(), bus_time=bus_time)
-    assert (b.sup.skipped_periods, b.sup.lost_frames, b.sup.sequence_gaps) == (2, 0, 0)
+    assert (
+        b.sup.reading.skipped_periods,
+        b.sup.reading.lost_frames,
+        b.sup.reading.sequence_gaps,
+    ) == (2, 0, 0)
 
 
 def test_a_late_frame_within_its_period_is_no_skip_and_no_drift():
@@ -795,4 +802,6 @@ def test_a_long_skip_is_periods_skipped_not_a_counter_wrap():
             assert out.cycle is not None, b.sup.safe
             ks.append(out.cycle.k)
         assert ks[2] - ks[1] == step, may_skip
-        assert (b.sup.lost_frames, b.sup.skipped_periods) == (lost, skipped), may_skip
+        assert (b.sup.reading.lost_frames, b.sup.reading.skipped_periods) == (lost, skipped), (
+            may_skip
+        )

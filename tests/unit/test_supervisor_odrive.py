@@ -320,7 +320,7 @@ def test_a_bad_estimate_is_rejected_never_a_crash_and_a_burst_is_safe(
         assert out.commands is not None
         torques = [odrive.parse_set_input_torque(d) for _, c, d in split(out) if c == 0x0E]
         assert torques == [pytest.approx(good.cycle.tau1), pytest.approx(good.cycle.tau2)]
-    assert b.sup.estimates_rejected == 1 and b.sup.phase is Phase.RUNNING
+    assert b.sup.reading.estimates_rejected == 1 and b.sup.phase is Phase.RUNNING
     for _ in range(4):  # the E2E burst rule: 5 rejected within 100 ms
         b.t += T
         b.estimates(node, data)
@@ -354,4 +354,4 @@ def test_a_period_the_axes_skipped_is_coasted_by_bus_time() -> None:
             assert out.cycle is not None, b.sup.safe
             ks.append(out.cycle.k)
         assert [k - ks[0] for k in ks] == [0, 1, 1 + step], realtime
-        assert b.sup.skipped_periods == step - 1
+        assert b.sup.reading.skipped_periods == step - 1

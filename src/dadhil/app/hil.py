@@ -35,7 +35,8 @@ from dadhil.app.recording import RecordOptions, open_recorder
 from dadhil.bus.shell import die_with_parent, open_bus
 from dadhil.config import Scenario, dump_scenario
 from dadhil.errors import DadhilError
-from dadhil.node.loop import CycleLog, LoopOptions, LoopSummary, run_controller
+from dadhil.node.loop import LoopOptions, run_controller
+from dadhil.node.records import CycleLog, LoopSummary
 from dadhil.node.supervisor import can_filters
 from dadhil.protocol.codec import Codec
 from firmware_sim.summary import EmulatorSummary

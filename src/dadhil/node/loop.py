@@ -25,11 +25,10 @@ from __future__ import annotations
 import gc
 import logging
 import math
-import mmap
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass
 from typing import Any, cast
 
 import can
@@ -40,7 +39,8 @@ from dadhil.bus.timing import percentile
 from dadhil.config import Scenario
 from dadhil.control.metrics import scenario_metrics
 from dadhil.errors import DadhilError
-from dadhil.node.recorder import LoopRecorder, RecorderStats
+from dadhil.node.recorder import LoopRecorder
+from dadhil.node.records import CycleLog, LoopSummary, LoopTiming, RecorderStats
 from dadhil.node.supervisor import (
     NO_READING,
     NOTHING,
@@ -117,128 +117,6 @@ def encoder_timeout_periods(timeout_ms: float | None, period_s: float, timing: s
             raise DadhilError(f"--encoder-timeout-ms {timeout_ms:g}: must be positive")
         return timeout_ms * 1e-3 / period_s
     return 3.0 if timing == "realtime" else 10.0 / period_s
-
-
-_CYCLE_FLOATS = (
-    *("rx", "sent", "sent_wall", "done_wall", "bus_ts"),
-    *("u", "tau1", "tau2", "disturbance", "r", "theta_hat", "speed"),
-)
-
-
-@dataclass
-class CycleLog:
-    """Preallocated per-cycle records of the RUNNING phase (no allocation per cycle)."""
-
-    capacity: int
-    rx: np.ndarray = field(init=False)
-    sent: np.ndarray = field(init=False)
-    sent_wall: np.ndarray = field(init=False)  # time.time(), comparable to bus timestamps
-    done_wall: np.ndarray = field(init=False)  # time.time() once both commands were out
-    bus_ts: np.ndarray = field(init=False)
-    counts: np.ndarray = field(init=False)
-    k: np.ndarray = field(init=False)
-    u: np.ndarray = field(init=False)
-    tau1: np.ndarray = field(init=False)
-    tau2: np.ndarray = field(init=False)
-    disturbance: np.ndarray = field(init=False)
-    r: np.ndarray = field(init=False)
-    theta_hat: np.ndarray = field(init=False)
-    speed: np.ndarray = field(init=False)
-    filled: np.ndarray = field(init=False)  # [n], for a reader in another process
-    n: int = 0
-    _shared: mmap.mmap | None = field(default=None, init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        for name in _CYCLE_FLOATS:
-            setattr(self, name, np.zeros(self.capacity))
-        self.counts = np.zeros(self.capacity, dtype=np.int64)
-        self.k = np.zeros(self.capacity, dtype=np.int64)
-        self.filled = np.zeros(1, dtype=np.int64)
-
-    def share(self) -> None:
-        """Move every array into one shared anonymous mapping (before a ``fork``), values kept.
-
-        A forked child then sees each record the moment the loop writes it
-        (:mod:`dadhil.node.recorder`); ``filled[0]`` says how many are complete.
-        """
-        names = (*_CYCLE_FLOATS, "counts", "k", "filled")
-        sizes = [getattr(self, name).nbytes for name in names]
-        self._shared = mmap.mmap(-1, max(1, sum(sizes)))
-        offset = 0
-        for name, size in zip(names, sizes, strict=True):
-            old = getattr(self, name)
-            new = np.frombuffer(self._shared, dtype=old.dtype, count=old.size, offset=offset)
-            new[:] = old
-            setattr(self, name, new)
-            offset += size
-
-    def full(self) -> bool:
-        return self.n >= self.capacity
-
-
-@dataclass(frozen=True)
-class LoopTiming:
-    """How the RUNNING cycles kept time (microseconds unless the name says otherwise)."""
-
-    latency_p50_us: float | None
-    latency_p99_us: float | None
-    latency_max_us: float
-    # From the frame's bus timestamp: includes any time it waited in our queue.
-    latency_from_bus_p50_us: float | None
-    latency_from_bus_p99_us: float | None
-    latency_from_bus_max_us: float
-    missed_cycles: int
-    missed_fraction: float
-    enc_interval_p50_us: float | None
-    enc_interval_max_us: float
-    enc_gaps_over_3_periods: int
-    encoder_timeout_us: float
-    enc_jitter_p99_us: float | None
-    cmd_interval_p50_us: float | None
-    cmd_jitter_p99_us: float | None
-    duration_s: float
-
-
-@dataclass(frozen=True)
-class LoopSummary:
-    """The result of one controller run; :meth:`to_dict` is its JSON."""
-
-    scenario: str
-    drive: str
-    observer: str
-    rate_hz: float
-    cycles: int
-    phase: str
-    cause: str | None  # why it ended in SAFE, one line (None after a clean run)
-    safe_cause: str | None  # the SafeCause's value
-    lost_encoder_frames: int
-    sequence_gaps: int
-    # RUNNING periods whose reading never came, by the bus's clock (realtime: the
-    # encoder skipped them, its counter stepping by one); coasted through.
-    skipped_encoder_periods: int
-    rejected: dict[str, int]
-    estop_sent: bool
-    safe_entered_wall: float | None
-    last_encoder_wall: float | None
-    metrics: dict[str, Any]  # dadhil.control.metrics over the RUNNING cycles (empty: none)
-    timing: LoopTiming | None
-    recording: RecorderStats | None = None  # with --record / --foxglove
-    angle_source: str = "load"  # [drive] angle_source: what the controller read
-    # Whose angle the metrics are of: "ENC_POS" (the load encoder), or "reading" (the
-    # controller's own, a motor-side one when no load encoder was on the bus).
-    tracking_of: str = "ENC_POS"
-    profile: str = "dadhil"  # [drive] profile: the drives' protocol (dadhil, odrive)
-    bus: str = ""  # python-can's channel_info of the bus the controller ran on
-
-    def to_dict(self) -> dict[str, Any]:
-        skip = ("metrics", "timing", "recording")
-        out = {k: v for k, v in asdict(self).items() if k not in skip}
-        out.update(self.metrics)
-        if self.timing is not None:
-            out.update(asdict(self.timing))
-        if self.recording is not None:
-            out.update(self.recording.to_dict())
-        return out
 
 
 class ControlLoop:
@@ -463,7 +341,7 @@ class ControlLoop:
             "phase": sup.phase.value,
             "cause": None if sup.safe is None else sup.safe.detail,
             "cycles": n,
-            "lost_encoder_frames": sup.lost_frames,
+            "lost_encoder_frames": sup.reading.lost_frames,
             "rejected": sup.rx.stats.rejected,
         }
         cycle = out.cycle
@@ -491,12 +369,13 @@ class ControlLoop:
         metrics: dict[str, Any] = {}
         timing = None
         period = sup.period
-        tracking_of = "ENC_POS" if sup.angle_source == "load" else "reading"
+        reading = sup.reading
+        tracking_of = "ENC_POS" if reading.source == "load" else "reading"
         if n:
             t = lg.k[:n] * period
             metrics = self._tracking(lg.k[:n], lg.counts[:n])
             witness = sup.load_witness
-            if sup.angle_source != "load" and any(c != NO_READING for _, c in witness):
+            if reading.source != "load" and any(c != NO_READING for _, c in witness):
                 # A motor-side reading hides the backlash: the load encoder, still on the
                 # bus as a witness, says how the load tracked; the reading's own figure too.
                 reading_rmse = metrics.get("rmse_rad")
@@ -505,7 +384,7 @@ class ControlLoop:
                 metrics["reading_rmse_rad"] = reading_rmse
                 tracking_of = "ENC_POS"
             timing = self._timing(n, period, float(t[-1] + period))
-        last = sup.last_encoder_at
+        last = reading.last_at
         return LoopSummary(
             scenario=sc.name,
             drive=sc.controller.drive,
@@ -515,9 +394,9 @@ class ControlLoop:
             phase=sup.phase.value,
             cause=None if sup.safe is None else sup.safe.detail,
             safe_cause=None if sup.safe is None else sup.safe.cause.value,
-            lost_encoder_frames=sup.lost_frames,
-            sequence_gaps=sup.sequence_gaps,
-            skipped_encoder_periods=sup.skipped_periods,
+            lost_encoder_frames=reading.lost_frames,
+            sequence_gaps=reading.sequence_gaps,
+            skipped_encoder_periods=reading.skipped_periods,
             rejected=sup.rx.stats.by_reason(),
             estop_sent=sup.estop_sent,
             safe_entered_wall=self.safe_wall,
@@ -525,7 +404,7 @@ class ControlLoop:
             metrics=metrics,
             timing=timing,
             recording=recording,
-            angle_source=sup.angle_source,
+            angle_source=reading.source,
             tracking_of=tracking_of,
             profile=sup.profile,
             bus=bus_description(self.bus),

@@ -19,7 +19,7 @@ Why a process, and how the loop hands things over
       recorder that falls a whole ring behind finds overwritten slots and
       counts them in :attr:`RecorderStats.dropped_frames`, never silently;
     * the cycles are already in the loop's preallocated
-      :class:`~dadhil.node.loop.CycleLog`, whose arrays move into shared
+      :class:`~dadhil.node.records.CycleLog`, whose arrays move into shared
       memory at the start; the child reads them behind the loop (its
       ``filled`` counter), so no cycle record is ever dropped;
     * the phase changes (a few per run) go through a non-blocking pipe.
@@ -62,18 +62,17 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import can
 
 from dadhil.bus.shell import die_with_parent
 from dadhil.errors import DadhilError
+from dadhil.node.records import CycleLog, RecorderStats
 from dadhil.protocol.encoder import counts_to_rad
 
 if TYPE_CHECKING:
     from dadhil.bus.mcaplog import McapWriter
-    from dadhil.node.loop import CycleLog
     from dadhil.node.supervisor import PhaseChange, Supervisor
 
 log = logging.getLogger("dadhil.node")
@@ -148,26 +147,6 @@ class McapSink:
 
     def close(self) -> None:
         self.writer.stop()
-
-
-@dataclass(frozen=True)
-class RecorderStats:
-    """What the recorder wrote, and what it could not (in the run's summary)."""
-
-    frames: int
-    cycles: int
-    events: int
-    dropped_frames: int
-    error: str | None  # a sink that failed (the run went on without it)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "recorded_frames": self.frames,
-            "recorded_cycles": self.cycles,
-            "recorded_events": self.events,
-            "record_dropped_frames": self.dropped_frames,
-            "record_error": self.error,
-        }
 
 
 class RecorderError(DadhilError):

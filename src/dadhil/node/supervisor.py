@@ -30,26 +30,18 @@ Phases (docs/design.md §4.4), each visible in CTRL_HEARTBEAT's State
        does; an ESTOP when a drive still reports ARMED (or no drive ever
        spoke) ``safe_window_s`` later, and the run ends. The first cause is kept.
 
-Cycles
-    Every ENC_POS frame is one cycle of the drives' command stream. Frames
-    lost on the bus are learnt from the alive counter (the CRC checked) and
-    coasted through, so the controller's reference time stays in step with the
-    plant's. The heartbeat goes out every ``heartbeat_period_s`` worth of
-    encoder frames (plant time, so lockstep runs keep it in step), after the
-    commands, and from the timer when no encoder frame comes.
-
-Angle source (``[drive] angle_source``, docs/design.md §4.8)
-    ``load`` (the default): ENC_POS is the reading and starts every cycle, as
-    above. ``motor`` / ``motor1`` (the ``odrive`` profile): drive 1's
-    Get_Encoder_Estimates starts every cycle instead, and the reading is the
-    load angle of the rotors, in counts of the ``[encoder]`` resolution:
-    ``theta = (2 pi / N) (p1 - p2) / 2`` for ``motor`` (p1, p2 the axes'
-    positions in turns, drive 2 mirrored; drive 2's latest estimate), or
-    ``2 pi p1 / N`` for ``motor1``. The estimates carry no alive counter: no
-    frame is learnt lost, and the encoder timeout (both axes for ``motor``) is
-    the only rule on their timing. A non-finite estimate, or an angle beyond
-    ENC_POS's 32-bit range, is rejected like a bad frame. ENC_POS, when it
-    comes, is a witness only: its reading is kept per RUNNING cycle
+Cycles (read -> decide -> write)
+    :class:`~dadhil.node.reading.Reading` reads the frames that carry the angle
+    (ENC_POS, or the ODrive estimates of a motor-side source, docs/design.md
+    §4.8) into cycles: each is one cycle of the drives' command stream, after
+    the periods it says never came (lost frames, skipped periods), which are
+    coasted through so that the controller's reference time stays the plant's.
+    The supervisor decides on them (phases, SAFE, the controller step); the
+    drive profile (:mod:`dadhil.node.drives`) writes the decisions as frames.
+    The heartbeat goes out every ``heartbeat_period_s`` worth of readings
+    (plant time, so lockstep runs keep it in step), after the commands, and
+    from the timer when no reading comes. With a motor-side source, ENC_POS is
+    a witness only: its reading is kept per RUNNING cycle
     (:attr:`Supervisor.load_witness`) for the tracking figures.
 
 Limits: one controller, two drives, one encoder. Nothing here raises for a
@@ -70,17 +62,15 @@ from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
 from dadhil.node.drives import Frame, drive_profile
 from dadhil.node.limits import LimitRule, SensorCheck
-from dadhil.protocol import odrive
+from dadhil.node.reading import CYCLE, HOLD, NO_READING, Read, Reading, source_ids
 from dadhil.protocol.codec import (
     Codec,
     ControllerState,
-    CounterJumpError,
     DriveMode,
     DriveState,
     EstopReason,
     FrameError,
     Node,
-    SignalValueError,
 )
 
 log = logging.getLogger("dadhil.node")
@@ -182,10 +172,6 @@ class PhaseChange(NamedTuple):
     new: Phase
 
 
-NO_READING = -(2**63)
-"""``CycleRecord.counts`` of a cycle without a valid encoder reading."""
-
-
 class CycleRecord(NamedTuple):
     """What one RUNNING control cycle computed (the shell adds its times)."""
 
@@ -218,14 +204,6 @@ _new = tuple.__new__
 _WIRE_MODE = {mode: int(mode) for mode in DriveMode}
 
 BUSY_ENCODER_LIMIT_S = 0.05
-BUS_SLOT_SLACK = 0.02
-"""A reading is in its period's slot until ``1 - BUS_SLOT_SLACK`` periods late by the
-bus's clock (see :meth:`Supervisor._bus_behind`); later, a period was skipped. The
-emulator never sends a frame a whole period late (it withdraws it): the slack only
-absorbs the jitter of its send stamps against the earliest one."""
-BUS_BASE_RISE = 1.0 / 1024
-"""Per cycle, the share of a later bus-time offset the slot base takes on (it drops to
-an earlier one at once): it follows a sender's clock drifting against the bus's."""
 
 
 def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str, Any]]:
@@ -238,19 +216,11 @@ def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str
     rx = codec.receiver("CTRL")
     filters = rx.can_filters()
     if scenario is not None and scenario.drive.profile == "odrive":
-        drive = scenario.drive
-        nodes = (drive.odrive_node1, drive.odrive_node2)
         fids = drive_profile(scenario, codec, rx).filters()
-        if drive.angle_source != "load":  # the reading: drive 1's estimates (and drive 2's)
-            used = nodes if drive.angle_source == "motor" else nodes[:1]
-            fids += [odrive.frame_id(n, odrive.OdriveCmd.GET_ENCODER_ESTIMATES) for n in used]
+        fids += source_ids(scenario.drive)
         for fid in fids:
             filters.append({"can_id": fid, "can_mask": 0x7FF, "extended": False})
     return filters
-
-
-_INT32 = 2**31
-"""A reading must fit ENC_POS's Position (32-bit signed counts), whatever its source."""
 
 
 class _Pending:
@@ -293,79 +263,41 @@ class Supervisor:
         self._wire_torque = int(DriveMode.TORQUE)
         self._wire_mode2 = int(self._mode2)
         self._end_s = options.duration_s - 1e-9
-        self.encoder_timeout_s = options.encoder_timeout_periods * self.period
-        # However busy the bus keeps us, this long without a valid ENC_POS is SAFE: the
-        # drives' command watchdog (docs/design.md §4.6) has given up on us by then.
-        self._busy_limit_s = max(2.0 * self.encoder_timeout_s, BUSY_ENCODER_LIMIT_S)
-        # A frame this soon after the last (bus time) is neither a timeout nor a
-        # counter wrap (see _frames_lost): the hot path needs no more checks.
-        self._on_time_s = min(self.encoder_timeout_s, 8.0 * self.period)
-        # Periods per second of bus time, when the bus's clock is the plant's (realtime):
-        # how far the plant moved between two readings is bounded by their bus times
-        # too, not only by their counters (an encoder the host stalled sends its next
-        # frame one counter step on, many periods later). 0: lockstep, counters only.
-        self._bus_rate = 1.0 / self.period if options.bus_time_is_plant_time else 0.0
-        self._bus_periods = 0  # bus-time periods between the last two valid readings
-        # encoder_may_skip, RUNNING: the bus time of a cycle's reading less its own time
-        # (k periods), at its lowest (a time-triggered sender is late, never early). A
-        # reading a whole period past its slot follows periods in which the encoder
-        # sent nothing, its counter stepping by one (the emulator on a host that
-        # stalled it skips periods): they are coasted through, so that the controller's
-        # time stays the plant's. _bus_late: the bus time from which the next reading
-        # is past its slot (the hot path's one test). See docs/design.md §3.10.
-        self._slots = options.encoder_may_skip and options.bus_time_is_plant_time
-        self._bus_base: float | None = None
-        self._bus_late = math.inf
         self._protocol = scenario.protocol
         self.rx = codec.receiver("CTRL", max_counter_jump=scenario.protocol.max_counter_jump)
-        self._unpack_enc = self.rx.unpacker("ENC_POS")
-        self._enc_counter = codec.counter_reader("ENC_POS")
+        # read: the frames that carry the angle, in cycles (dadhil.node.reading)
+        self.reading = reading = Reading(
+            scenario,
+            codec,
+            self.rx,
+            timeout_periods=options.encoder_timeout_periods,
+            bus_time_is_plant_time=options.bus_time_is_plant_time,
+            slots=options.encoder_may_skip,
+        )
+        self.encoder_timeout_s = reading.timeout_s
+        # However busy the bus keeps us, this long without a valid reading is SAFE: the
+        # drives' command watchdog (docs/design.md §4.6) has given up on us by then.
+        self._busy_limit_s = max(2.0 * self.encoder_timeout_s, BUSY_ENCODER_LIMIT_S)
+        self._read_running = reading.running
+        self._fast_id = reading.fast_id
+        self._readers = reading.handlers
+        self._slots = reading.slots
+        self._motor_source = reading.source != "load"
+        self.load_witness: list[tuple[int, int]] = []  # (k, ENC_POS counts) per RUNNING cycle
         self._hb = codec.encoder("CTRL_HEARTBEAT")
         self._estop = codec.encoder("ESTOP")
-        self._enc_id = codec.frame_id("ENC_POS")
         self.scenario_can_filters = can_filters(codec, scenario)
-        # The drive profile (docs/design.md §4.7): what the commands, the drives'
+        # write: the drive profile (docs/design.md §4.7): what the commands, the drives'
         # reports and the arming look like on the bus; nothing else depends on it.
         self.profile = scenario.drive.profile
         self.drives = drive_profile(scenario, codec, self.rx)
         self._asks_modes = self.drives.asks_modes
         self._requested: list[DriveMode | None] = [None, None]  # the mode asked of each drive
-        self.odrive_nodes = (scenario.drive.odrive_node1, scenario.drive.odrive_node2)
         self._pack1, self._pack2 = self.drives.pack
         self.cmd_ids = self.drives.cmd_ids
-        status = {
+        self._dispatch: dict[int, Callable[[float, bytes | bytearray], None]] = {
             self.drives.report_ids[0]: self._report1,
             self.drives.report_ids[1]: self._report2,
-        }
-        # The angle source (docs/design.md §4.8): which frame starts a cycle and
-        # carries the reading. ENC_POS's flat RUNNING path only for the load encoder.
-        self.angle_source = scenario.drive.angle_source
-        self._fast_id = self._enc_id
-        self._reading_name = "ENC_POS"
-        reading: dict[int, Callable[[float, bytes | bytearray, float | None], Output | None]]
-        reading = {self._enc_id: self._encoder_frame}
-        self.load_witness: list[tuple[int, int]] = []  # (k, ENC_POS counts) per RUNNING cycle
-        self._witness = NO_READING  # ENC_POS counts since the last cycle (motor source)
-        self._est2: float | None = None  # drive 2's latest position [turns]
-        self._est2_at: float | None = None
-        self.estimates_rejected = 0
-        self._dual_estimates = self.angle_source == "motor"
-        if self.angle_source != "load":
-            n1, n2 = self.odrive_nodes
-            est = odrive.OdriveCmd.GET_ENCODER_ESTIMATES
-            self._fast_id = -1  # no frame takes ENC_POS's flat path
-            self._reading_name = f"Get_Encoder_Estimates of DRV1 (ODrive node {n1})"
-            self._est1_id = odrive.frame_id(n1, est)
-            # counts per turn of each rotor, in the load's sense (motor 2 mirrored)
-            gear = scenario.plant.gear_ratio
-            cpr = scenario.encoder.counts_per_rev
-            self._counts_per_turn = cpr / gear
-            reading = {self._enc_id: self._witness_frame, self._est1_id: self._estimates1}
-            if self._dual_estimates:
-                reading[odrive.frame_id(n2, est)] = self._estimates2
-        self._dispatch = {
-            **reading,
-            **status,
             codec.frame_id("ESTOP"): self._estop_frame,
         }
         self._ramp_cycles = max(1, round(options.ramp_s / self.period))
@@ -378,18 +310,9 @@ class Supervisor:
         self.drive_state = [DriveState.BOOT, DriveState.BOOT]
         self.drive_fault = [0, 0]  # the last report's fault bits (DriveFault; ODrive: axis error)
         self.drive_seen = [False, False]
-        self.lost_frames = 0
-        self.sequence_gaps = 0
-        self.skipped_periods = 0  # RUNNING periods with no reading by the bus's clock
         self.estop_sent = False
         self.started_at: float | None = None
-        self.first_encoder_at: float | None = None
-        self.last_encoder_at: float | None = None
-        self.last_encoder_bus: float | None = None  # bus time of the last valid ENC_POS
         self._rejects: deque[float] = deque()
-        self._last_counter: int | None = None
-        self._counter_step = 0  # of the last ENC_POS with a checked CRC
-        self._k_enc = 0  # encoder frames since the start (heartbeat schedule)
         self._k_run = 0  # cycles since RUNNING
         self._armed_k = 0  # cycles since both drives reported ARMED (READY)
         self._stop_k = 0  # DISABLE cycles in STOPPING
@@ -423,17 +346,22 @@ class Supervisor:
         """
         if frame_id == self._fast_id and self.phase is _RUNNING:
             return self._running_encoder(t, data, bus_time)
+        reader = self._readers.get(frame_id)
+        if reader is not None:
+            p = self._begin()
+            out = self._on_read(t, reader(t, data, bus_time))
+            return p.output() if out is None else out
         handler = self._dispatch.get(frame_id)
         if handler is None:
             return NOTHING
         p = self._begin()
-        out = handler(t, data, bus_time)
-        return p.output() if out is None else out
+        handler(t, data)
+        return p.output()
 
     def on_encoder(
         self, t: float, data: bytes | bytearray, bus_time: float | None = None
     ) -> Output:
-        return self.on_frame(t, self._enc_id, data, bus_time)
+        return self.on_frame(t, self.reading.enc_id, data, bus_time)
 
     def on_status(self, t: float, drive: int, data: bytes | bytearray) -> Output:
         """Drive ``drive``'s report (1 or 2): DRVn_STATUS, or an ODrive Heartbeat."""
@@ -443,7 +371,7 @@ class Supervisor:
 
     def on_estop(self, t: float, data: bytes | bytearray) -> Output:
         p = self._begin()
-        self._estop_frame(t, data, None)
+        self._estop_frame(t, data)
         return p.output()
 
     def on_signal(self, t: float, name: str) -> Output:
@@ -497,21 +425,18 @@ class Supervisor:
             return p.output()
         if t - self._last_hb >= 2.0 * opt.heartbeat_period_s:
             self._heartbeat(t)  # while no encoder frames come
-        last = self.last_encoder_at
-        if last is None:
+        oldest = self.reading.oldest()
+        if oldest is None:
             if self.started_at is not None and t - self.started_at > opt.start_timeout_s:
                 self._enter_safe(
                     t,
                     SafeCause.START_TIMEOUT,
-                    f"no {self._reading_name} frame within {opt.start_timeout_s:g} s: "
+                    f"no {self.reading.name} frame within {opt.start_timeout_s:g} s: "
                     "is the emulator or rig on this bus?",
                 )
             return p.output()
-        what = self._reading_name
-        if self._dual_estimates and self._drive2_reading_at() < last:
-            last = self._drive2_reading_at()
-            what = f"Get_Encoder_Estimates of DRV2 (ODrive node {self.odrive_nodes[1]})"
-        first = self.first_encoder_at
+        last, what = oldest
+        first = self.reading.first_at
         if (
             self.phase in (Phase.INIT, Phase.READY)
             and first is not None
@@ -538,12 +463,6 @@ class Supervisor:
             )
         return p.output()
 
-    def _drive2_reading_at(self) -> float:
-        """When drive 2's estimates last came (``motor``; before any: drive 1's first)."""
-        at = self._est2_at if self._est2_at is not None else self.first_encoder_at
-        assert at is not None
-        return at
-
     def deadline(self) -> float:
         """The latest shell time at which :meth:`on_timer` must run next."""
         opt = self.options
@@ -551,22 +470,21 @@ class Supervisor:
             assert self.safe is not None
             return min(self._last_disarm + self.period, self.safe.t + opt.safe_window_s)
         due = self._last_hb + 2.0 * opt.heartbeat_period_s
-        last = self.last_encoder_at
-        if last is None:
+        oldest = self.reading.oldest()
+        if oldest is None:
             if self.started_at is not None:
                 due = min(due, self.started_at + opt.start_timeout_s + 1e-4)
             return due
-        if self._dual_estimates:
-            last = min(last, self._drive2_reading_at())
-        due = min(due, last + self.encoder_timeout_s + 1e-4)
-        if self.phase in (Phase.INIT, Phase.READY) and self.first_encoder_at is not None:
-            due = min(due, self.first_encoder_at + opt.arm_timeout_s + 1e-4)
+        due = min(due, oldest[0] + self.encoder_timeout_s + 1e-4)
+        first = self.reading.first_at
+        if self.phase in (Phase.INIT, Phase.READY) and first is not None:
+            due = min(due, first + opt.arm_timeout_s + 1e-4)
         return due
 
     @property
     def awaiting_encoder(self) -> bool:
         """No ENC_POS frame yet (the shell then watches that its peer still lives)."""
-        return self.last_encoder_at is None and self.phase is not Phase.SAFE
+        return self.reading.last_at is None and self.phase is not Phase.SAFE
 
     # ---------------------------------------------------------------- handlers
 
@@ -581,215 +499,50 @@ class Supervisor:
     def _running_encoder(self, t: float, data: bytes | bytearray, bus_time: float | None) -> Output:
         """ENC_POS in RUNNING: the hot path, whose time is the cycle's latency.
 
-        The common frame (valid, one counter step after the last, on time by
-        the bus's clock) is handled inline; anything else takes the general
-        path of :meth:`_encoder_frame`, with the same result.
+        The common frame (the reading's counts: :meth:`Reading.running`) goes
+        straight to the control step; anything else takes :meth:`_on_read`,
+        with the same result.
         """
-        try:
-            counts, _vel, _status = self._unpack_enc(data)
-        except FrameError as exc:
-            p = self._begin()
-            out = self._encoder_error(t, data, bus_time, exc)
-            return p.output() if out is None else out
-        counter = self._enc_counter(data)
-        last = self._last_counter
-        last_bus = self.last_encoder_bus
-        if (
-            last is None
-            or (counter - last) & 15 != 1
-            or (
-                bus_time is not None
-                and last_bus is not None
-                and (bus_time - last_bus > self._on_time_s or bus_time >= self._bus_late)
-            )
-        ):
-            p = self._begin()
-            out = self._encoder_valid(t, data, bus_time, counts)
-            return p.output() if out is None else out
-        self._last_counter = counter
-        self._counter_step = 1
-        self.last_encoder_at = t
-        self._bus_periods = (
-            0
-            if last_bus is None or bus_time is None
-            else round((bus_time - last_bus) * self._bus_rate)
-        )
-        self.last_encoder_bus = bus_time
-        self._k_enc += 1
-        out = self._control(t, counts, 0)
-        return self._p.output() if out is None else out
+        read = self._read_running(t, data, bus_time)
+        if isinstance(read, int):
+            out = self._control(t, read, 0)
+            return self._p.output() if out is None else out
+        p = self._begin()
+        out = self._on_read(t, read)
+        return p.output() if out is None else out
 
-    def _encoder_frame(
-        self, t: float, data: bytes | bytearray, bus_time: float | None
-    ) -> Output | None:
-        """One ENC_POS: a control cycle if it is valid (see :meth:`_control` for the return).
+    def _on_read(self, t: float, read: Read) -> Output | None:
+        """Decide on what a reading frame told (see :meth:`_control` for the return).
 
-        Only time and the counters of CRC-checked frames say how many cycles
-        passed: a rejected frame (bad CRC or DLC, stale counter, a value out of
-        range) is answered with the commands held (the drives' command stream
-        and a lockstep peer must go on) without stepping the controller, so
-        forged or corrupted frames cannot move its clock ahead of the plant's.
-        A counter jump beyond the tolerance is a CRC-checked frame whose counter
-        says how many went missing: those are coasted through, and the cycle
-        is a prediction (the reading itself is not trusted).
+        A rejected frame counts toward the E2E burst; a rejected reading is
+        answered with the commands held (the drives' command stream and a
+        lockstep peer must go on) without a control step; a sender silent
+        beyond the timeout by the bus's clock is SAFE once the drives are
+        asked to arm (READY on), even though this frame came.
         """
-        try:
-            counts, _vel, _status = self._unpack_enc(data)
-        except FrameError as exc:
-            return self._encoder_error(t, data, bus_time, exc)
-        return self._encoder_valid(t, data, bus_time, counts)
-
-    def _encoder_error(
-        self, t: float, data: bytes | bytearray, bus_time: float | None, exc: FrameError
-    ) -> Output | None:
-        self._reject(t, "ENC_POS", exc)
-        if isinstance(exc, CounterJumpError):
-            lost = self._frames_lost(data, bus_time)
-            self._encoder_tick(t, bus_time)
-            if self.phase is not _SAFE:
-                return self._cycle(t, None, lost)
-        elif self.phase not in _QUIET:
-            self._hold()
-        return None
-
-    def _encoder_valid(
-        self, t: float, data: bytes | bytearray, bus_time: float | None, counts: int
-    ) -> Output | None:
-        last_bus = self.last_encoder_bus
-        lost = self._frames_lost(data, bus_time)
-        self._encoder_tick(t, bus_time)
-        if (
-            bus_time is not None
-            and last_bus is not None
-            and self._counter_step == 1
-            and bus_time - last_bus > self.encoder_timeout_s
-            and self.phase not in (Phase.INIT, Phase.SAFE, Phase.STOPPED)
-        ):
-            # The encoder sent nothing in between (its counter stepped by one), for
-            # longer than the timeout by the bus's clock: it was silent, even though
-            # this frame came. (Frames lost on the way to us step the counter more.)
-            self._enter_safe(
-                t,
-                SafeCause.ENCODER_TIMEOUT,
-                f"encoder timeout: ENC_POS silent for {(bus_time - last_bus) * 1e3:.1f} ms "
-                f"of bus time ({self.options.encoder_timeout_periods:g} periods)",
-            )
-            return None
-        if self.phase is not _SAFE:
-            return self._cycle(t, counts, lost)
-        return None
-
-    # -------------------------------------------- motor-side angle (docs/design.md §4.8)
-
-    def _estimates1(
-        self, t: float, data: bytes | bytearray, bus_time: float | None
-    ) -> Output | None:
-        """Drive 1's Get_Encoder_Estimates: one cycle, as ENC_POS is with the load source.
-
-        A rejected frame is answered with the commands held, without a control
-        step (as a rejected ENC_POS is); the bus time since the last one says
-        whether the axis was silent beyond the timeout (there is no counter).
-        """
-        name = self._reading_name
-        try:
-            pos1 = odrive.parse_encoder_estimates(data, self._est1_id).pos_turns
-            counts: int | None = self._motor_counts(pos1)
-        except FrameError as exc:
-            self.estimates_rejected += 1
-            self._reject(t, name, exc)
-            if self.phase not in _QUIET:
+        if read.error is not None:
+            self._reject(t, read.name, read.error)
+        step = read.step
+        ph = self.phase
+        if step is not CYCLE:
+            if step is HOLD and ph not in _QUIET:
                 self._hold()
             return None
-        last_bus = self.last_encoder_bus
-        self._encoder_tick(t, bus_time)
-        ph = self.phase
         if ph is _SAFE:
             return None
-        if ph is not _INIT and ph is not _STOPPED:
-            silent = None
-            if (
-                bus_time is not None
-                and last_bus is not None
-                and bus_time - last_bus > self.encoder_timeout_s
-            ):
-                silent = (name, bus_time - last_bus, "of bus time")
-            if self._dual_estimates and t - self._drive2_reading_at() > self.encoder_timeout_s:
-                node2 = self.odrive_nodes[1]
-                silent = (
-                    f"Get_Encoder_Estimates of DRV2 (ODrive node {node2})",
-                    t - self._drive2_reading_at(),
-                    "",
-                )
-            if silent is not None:
-                what, gap, clock = silent
-                self._enter_safe(
-                    t,
-                    SafeCause.ENCODER_TIMEOUT,
-                    f"encoder timeout: {what} silent for {gap * 1e3:.1f} ms{' ' if clock else ''}"
-                    f"{clock} ({self.options.encoder_timeout_periods:g} periods; the axes "
-                    f"must send them every period: encoder_msg_rate_ms = {self.period * 1e3:g})",
-                )
-                return None
-        if self._dual_estimates and self._est2 is None:
-            counts = None  # no reading of drive 2 yet (INIT): nothing to average
+        if read.silence is not None and ph is not _INIT and ph is not _STOPPED:
+            self._enter_safe(t, SafeCause.ENCODER_TIMEOUT, f"encoder timeout: {read.silence}")
+            return None
         k = self._k_run
-        skipped = self._bus_behind(bus_time) if ph is _RUNNING else 0
-        if skipped > 0:  # no counter here: the bus's clock alone tells a skipped period
-            self.skipped_periods += skipped
-        out = self._cycle(t, counts, max(0, skipped))
-        if ph is _RUNNING:  # this was a control cycle: its witness
-            self.load_witness.append((k, self._witness))
-            self._witness = NO_READING
+        out = self._cycle(t, read.counts, read.coast)
+        if self._motor_source and ph is _RUNNING:  # a control cycle: its witness
+            self.load_witness.append((k, self.reading.take_witness()))
         return out
 
-    def _estimates2(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
-        """Drive 2's Get_Encoder_Estimates: kept for the next cycle (source ``motor``)."""
-        fid = odrive.frame_id(self.odrive_nodes[1], odrive.OdriveCmd.GET_ENCODER_ESTIMATES)
-        try:
-            pos2 = odrive.parse_encoder_estimates(data, fid).pos_turns
-            self._check_counts(-pos2 * self._counts_per_turn, fid)
-        except FrameError as exc:
-            self.estimates_rejected += 1
-            self._reject(
-                t, f"Get_Encoder_Estimates of DRV2 (ODrive node {self.odrive_nodes[1]})", exc
-            )
-            return
-        self._est2 = pos2
-        self._est2_at = t
-
-    def _motor_counts(self, pos1: float) -> int:
-        """The reading of drive 1's position [turns] (and drive 2's latest), in load counts.
-
-        Rotor i's load angle is ``2 pi p_i / N`` in its own sense; motor 2 is mounted
-        mirrored, so the load's sense is ``-p2``. The mean of the two cancels the
-        half gap while the preload holds them on opposite flanks.
-        """
-        x = pos1 * self._counts_per_turn
-        if self._dual_estimates and self._est2 is not None:
-            x = 0.5 * (x - self._est2 * self._counts_per_turn)
-        self._check_counts(x, self._est1_id)
-        return math.floor(x)
-
-    @staticmethod
-    def _check_counts(x: float, fid: int) -> None:
-        if not -_INT32 <= x < _INT32:
-            raise SignalValueError(
-                "Get_Encoder_Estimates", fid, f"angle of {x:.6g} counts beyond ENC_POS's range"
-            )
-
-    def _witness_frame(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
-        """ENC_POS with a motor-side source: the load encoder's reading, for the figures only."""
-        try:
-            counts, _vel, _status = self._unpack_enc(data)
-        except FrameError as exc:
-            self._reject(t, "ENC_POS", exc)
-            return
-        self._witness = counts
-
-    def _report1(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
+    def _report1(self, t: float, data: bytes | bytearray) -> None:
         self._report(t, 0, data)
 
-    def _report2(self, t: float, data: bytes | bytearray, _bus_time: float | None) -> None:
+    def _report2(self, t: float, data: bytes | bytearray) -> None:
         self._report(t, 1, data)
 
     def _report(self, t: float, index: int, data: bytes | bytearray) -> None:
@@ -805,9 +558,7 @@ class Supervisor:
         if report.state is DriveState.FAULT and self.phase in (Phase.READY, Phase.RUNNING):
             self._enter_safe(t, SafeCause.DRIVE_FAULT, report.detail)
 
-    def _estop_frame(
-        self, t: float, data: bytes | bytearray, _bus_time: float | None = None
-    ) -> None:
+    def _estop_frame(self, t: float, data: bytes | bytearray) -> None:
         try:
             source, reason = self.rx.unpacker("ESTOP")(data)
         except FrameError as exc:
@@ -870,7 +621,7 @@ class Supervisor:
         return None
 
     def _heartbeat_if_due(self, t: float) -> None:
-        if self._k_enc % self._hb_cycles == 0 and self.phase not in _QUIET:
+        if self.reading.ticks % self._hb_cycles == 0 and self.phase not in _QUIET:
             self._heartbeat(t)
 
     def _control(self, t: float, counts: int | None, lost: int) -> Output | None:
@@ -912,24 +663,17 @@ class Supervisor:
             ),
         )
         self._k_run = k + 1
-        bus = self.last_encoder_bus
-        if self._slots and bus is not None:
-            offset = bus - tref
-            base = self._bus_base
-            if base is None or offset < base:
-                base = offset
-            else:
-                base += (offset - base) * BUS_BASE_RISE
-            self._bus_base = base
-            self._bus_late = base + (k + 2 - BUS_SLOT_SLACK) * period
+        reading = self.reading
+        if self._slots:
+            reading.placed(k)
         # The rules look at what this cycle computed (its reading, innovation, u):
         # on a breach the disarm replaces the commands before anything is sent.
         elapsed = lost + 1
-        if self._bus_periods > elapsed:  # a late reading: the plant had that long to move
-            elapsed = self._bus_periods
+        if reading.bus_periods > elapsed:  # a late reading: the plant had that long to move
+            elapsed = reading.bus_periods
         breach = self.sensor_check.cycle(counts, elapsed, u, ctrl.innovation, r)
         end = tref + period >= self._end_s
-        if breach is None and not end and self._k_enc % self._hb_cycles:
+        if breach is None and not end and reading.ticks % self._hb_cycles:
             return _new(Output, (commands, (), cycle, ()))
         p = self._begin()  # nothing is pending when a RUNNING cycle runs
         p.commands = commands
@@ -942,70 +686,6 @@ class Supervisor:
             self._stop_k = 0
         self._heartbeat_if_due(t)
         return None
-
-    def _encoder_tick(self, t: float, bus_time: float | None) -> None:
-        if self.first_encoder_at is None:
-            self.first_encoder_at = t
-        self.last_encoder_at = t
-        prev = self.last_encoder_bus
-        self._bus_periods = (
-            0 if prev is None or bus_time is None else round((bus_time - prev) * self._bus_rate)
-        )
-        self.last_encoder_bus = bus_time
-        self._k_enc += 1
-
-    def _frames_lost(self, data: bytes | bytearray, bus_time: float | None) -> int:
-        """The periods to coast through before this ENC_POS (its CRC checked).
-
-        The alive counter tells the frames lost modulo 16; when the bus's
-        timestamps follow the plant's clock (realtime), the bus time since the
-        last valid frame tells how many times 16 more went missing (a
-        receiver's queue that overflowed during a host stall). In RUNNING the
-        bus time of the reading's slot (:meth:`_bus_behind`) also tells the
-        periods the encoder skipped, sending nothing (its counter stepped by
-        one): those are coasted through too, and counted in
-        :attr:`skipped_periods`. Lockstep has no such clock: the counter alone
-        decides there.
-        """
-        counter = self._enc_counter(data)
-        last = self._last_counter
-        self._last_counter = counter
-        if last is None:
-            self._counter_step = 0
-            return 0
-        self._counter_step = (counter - last) % 16
-        told = lost = max(0, self._counter_step - 1)
-        prev = self.last_encoder_bus
-        if self.options.bus_time_is_plant_time and bus_time is not None and prev is not None:
-            periods = round((bus_time - prev) / self.period)
-            if periods - 1 >= lost + 8:  # about 16 more: the counter wrapped
-                lost += 16 * round((periods - 1 - lost) / 16)
-        total = lost
-        if self.phase is _RUNNING and self._bus_base is not None and bus_time is not None:
-            # The slot says how many periods passed; the counter how many frames of
-            # them were lost (modulo 16): the wraps read into the gap above may not
-            # exceed the slot's count, and the rest the encoder skipped.
-            total = max(told, self._bus_behind(bus_time))
-            lost = told + 16 * min((lost - told) // 16, (total - told) // 16)
-            self.skipped_periods += total - lost
-        if lost:
-            self.sequence_gaps += 1
-            self.lost_frames += lost
-        return total
-
-    def _bus_behind(self, bus_time: float | None) -> int:
-        """Periods between the next cycle's slot and this reading's, by the bus's clock.
-
-        The reading's bus time, less the slot base (the earliest offset of a
-        reading from its cycle's time), in whole periods, a reading up to
-        ``1 - BUS_SLOT_SLACK`` periods late counted in its own slot; negative when
-        the controller is ahead of the bus. 0 before the first cycle that set the
-        base (``encoder_may_skip`` only); the callers ask in RUNNING only.
-        """
-        base = self._bus_base
-        if base is None or bus_time is None:
-            return 0
-        return math.floor((bus_time - base) * self._bus_rate + BUS_SLOT_SLACK) - self._k_run
 
     # ----------------------------------------------------------------- writing
 
@@ -1053,6 +733,8 @@ class Supervisor:
             return
         log.info("phase %s -> %s", self.phase.value, phase.value)
         self._p.changes.append(PhaseChange(t, self.phase, phase))
+        if self.phase is _RUNNING:
+            self.reading.unplaced()  # no cycles any more: no slots
         self.phase = phase
         if phase is not Phase.SAFE:
             self._heartbeat(t)
