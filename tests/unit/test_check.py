@@ -14,35 +14,37 @@ import can
 import cantools
 import pytest
 
-from dadhil.app.check import (
+from dadhil.app.check_jog import (
     BusSession,
-    CheckError,
     GapModel,
-    NativeLink,
-    OdriveLink,
-    Tally,
-    Verdict,
-    axis_error_names,
     check_jog_limits,
-    check_profile,
-    drive_state_of,
+    drive_link,
     estimate_gap,
     excess_model,
+    judge_gap,
+    judge_preload,
+    judge_sign,
+    still,
+)
+from dadhil.app.check_passive import (
+    CheckError,
+    Tally,
+    axis_error_names,
+    check_profile,
     judge_axis,
     judge_drive,
     judge_e2e,
-    judge_gap,
     judge_other_controller,
     judge_passive,
-    judge_preload,
     judge_rate,
-    judge_sign,
+)
+from dadhil.app.verdict import (
+    Verdict,
     overall,
-    still,
 )
 from dadhil.config import load_scenario
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import Codec, DriveMode, DriveState
+from dadhil.protocol.codec import Codec, ControllerState, DriveMode, DriveState
 from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
 from firmware_sim.odrive import OdriveAxis, OdriveTiming
 
@@ -264,80 +266,110 @@ def test_odrive_nodes_that_hold_a_dbc_message_are_refused() -> None:
         check_profile(PAPER.with_drive(profile="odrive", odrive_node1=8), CODEC)
 
 
-def test_heartbeat_maps_to_the_supervisor_s_drive_state() -> None:
-    def beat(err: int, st: AxisState) -> od.Heartbeat:
-        return od.parse_heartbeat(od.heartbeat(err, st))
-
-    assert drive_state_of(beat(0, AxisState.IDLE)) is DriveState.IDLE
-    assert drive_state_of(beat(0, AxisState.CLOSED_LOOP_CONTROL)) is DriveState.ARMED
-    assert drive_state_of(beat(0x40, AxisState.CLOSED_LOOP_CONTROL)) is DriveState.FAULT
-    assert drive_state_of(beat(0, AxisState.STARTUP_SEQUENCE)) is DriveState.BOOT
-
-
 def _deliver(axes: dict[int, OdriveAxis], t: float, frames) -> None:
     for f in frames:
         node, cmd = od.split_id(f.arbitration_id)
-        axes[node].receive(t, cmd, f.data)
+        if node in axes:  # not the controller's heartbeat
+            axes[node].receive(t, cmd, f.data)
 
 
-def _beats(link: OdriveLink, axes: dict[int, OdriveAxis], t: float) -> None:
+def _beats(session: BusSession, axes: dict[int, OdriveAxis], t: float) -> None:
     for axis in axes.values():
         for f in axis.frames(t, 0.0, 0.0):
-            link.receive(f.arbitration_id, f.data)
+            session._frame(can.Message(arbitration_id=f.arbitration_id, data=f.data))
 
 
-def test_odrive_link_arms_streams_and_disarms_an_emulated_axis() -> None:
-    link = OdriveLink((1, 2))
+class _Sent:
+    """A bus that keeps what the jog's session sends."""
+
+    def __init__(self) -> None:
+        self.frames: list[can.Message] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.frames.append(msg)
+
+    def take(self) -> list[can.Message]:
+        out, self.frames = self.frames, []
+        return out
+
+
+def _odrive_session(nodes: tuple[int, int] = (1, 2)) -> tuple[BusSession, _Sent]:
+    bus = _Sent()
+    scenario = ODRIVE.with_drive(odrive_node1=nodes[0], odrive_node2=nodes[1])
+    return BusSession(bus, CODEC, scenario), bus  # type: ignore[arg-type]
+
+
+def test_the_jog_arms_streams_and_disarms_an_emulated_odrive_axis() -> None:
+    session, bus = _odrive_session()
+    link = session.link
     axes = {n: OdriveAxis(n) for n in (1, 2)}
-    _deliver(axes, 0.0, link.commands(None, None))  # INIT: IDLE asked, zero torques
-    _beats(link, axes, 0.0)
-    assert link.state == {1: DriveState.IDLE, 2: DriveState.IDLE}
+    session.cycle(None, None)  # INIT: IDLE asked, zero torques
+    _deliver(axes, 0.0, bus.take())
+    _beats(session, axes, 0.0)
+    assert link.state == [DriveState.IDLE, DriveState.IDLE]
     t = 0.001
-    _deliver(axes, t, link.commands(0.04, None))  # drive 1 armed, its torque applies at once
+    session.cycle(0.04, None)  # drive 1 armed, its torque applies at once
+    _deliver(axes, t, bus.take())
     assert axes[1].closed_loop and axes[1].output == pytest.approx(0.04)
     assert not axes[2].closed_loop
-    again = link.commands(0.03, None)
-    assert [od.split_id(f.arbitration_id)[1] for f in again] == [OdriveCmd.SET_INPUT_TORQUE] * 2
+    session.cycle(0.03, None)
+    again = bus.take()  # (within 100 ms of the last heartbeat: no heartbeat)
+    assert [od.split_id(m.arbitration_id)[1] for m in again] == [OdriveCmd.SET_INPUT_TORQUE] * 2
     for k in range(1, 80):  # every cycle feeds the 50 ms watchdog
-        _deliver(axes, t + k * 1e-3, link.commands(0.03, 0.01))
+        session.cycle(0.03, 0.01)
+        _deliver(axes, t + k * 1e-3, bus.take())
     assert axes[1].closed_loop and axes[2].closed_loop
     assert axes[1].axis_error == AxisError.NONE, "the torque stream fed the watchdog"
     assert axes[2].output == pytest.approx(0.01)
-    _beats(link, axes, 0.1)
-    assert link.armed and link.with_heartbeat() == []  # both report what they were asked
-    _deliver(axes, 0.101, link.commands(None, None))
+    _beats(session, axes, 0.1)
+    assert link.armed and link.again() == []  # both report what they were asked
+    session.cycle(None, None)
+    _deliver(axes, 0.101, bus.take())
     assert not axes[1].closed_loop and not axes[2].closed_loop
     assert all(a.axis_error == AxisError.NONE for a in axes.values())  # IDLE latches nothing
 
 
-def test_odrive_link_asks_again_with_the_heartbeat_until_reported() -> None:
-    link = OdriveLink((1, 2))
-    link.commands(0.0, None)
-    link.receive(od.frame_id(1, OdriveCmd.HEARTBEAT), od.heartbeat(0, AxisState.IDLE))
-    cmds = [od.split_id(f.arbitration_id) for f in link.with_heartbeat()]
+def test_the_jog_asks_an_odrive_axis_again_with_the_heartbeat_until_reported() -> None:
+    session, bus = _odrive_session()
+    session.cycle(0.0, None)
+    bus.take()
+    link = session.link
+    link.report(0, od.heartbeat(0, AxisState.IDLE))
+    session.heartbeat(ControllerState.READY)
+    cmds = [od.split_id(m.arbitration_id) for m in bus.take()[1:]]  # after CTRL_HEARTBEAT
     assert cmds == [(1, OdriveCmd.SET_CONTROLLER_MODE), (1, OdriveCmd.SET_AXIS_STATE)]
-    link.receive(
-        od.frame_id(1, OdriveCmd.HEARTBEAT), od.heartbeat(0, AxisState.CLOSED_LOOP_CONTROL)
+    link.report(0, od.heartbeat(0, AxisState.CLOSED_LOOP_CONTROL))
+    assert link.again() == []
+
+
+def test_the_jog_stops_on_an_odrive_fault_naming_it_and_estops_each_axis() -> None:
+    session, _bus = _odrive_session((3, 4))
+    session._frame(
+        can.Message(
+            arbitration_id=od.frame_id(4, OdriveCmd.HEARTBEAT),
+            data=od.heartbeat(0x2000000, AxisState.IDLE),
+        )
     )
-    assert link.with_heartbeat() == []
-
-
-def test_odrive_link_fault_text_and_estop() -> None:
-    link = OdriveLink((3, 4))
-    link.receive(od.frame_id(4, OdriveCmd.HEARTBEAT), od.heartbeat(0x2000000, AxisState.IDLE))
-    assert link.state[2] is DriveState.FAULT
-    assert link.fault_text(2) == "ODrive node 4 axis error ESTOP_REQUESTED"
-    ids = [f.arbitration_id for f in link.estop_frames()]
+    link = session.link
+    assert link.state[1] is DriveState.FAULT
+    assert link.detail[1] == "DRV2 (ODrive node 4) axis error 0x2000000 (ESTOP_REQUESTED)"
+    ids = [f.arbitration_id for f in link.profile.estop_frames()]
     assert ids == [od.frame_id(3, OdriveCmd.ESTOP), od.frame_id(4, OdriveCmd.ESTOP)]
+    session._frame(can.Message(arbitration_id=od.frame_id(4, OdriveCmd.HEARTBEAT), data=b"\x01"))
+    assert session.malformed == 1 and link.state[1] is DriveState.FAULT  # the state is kept
 
 
-def test_native_link_disable_and_torque() -> None:
-    link = NativeLink(CODEC)
+def test_the_jog_disables_and_commands_native_drives() -> None:
+    bus = _Sent()
+    session = BusSession(bus, CODEC, PAPER)  # type: ignore[arg-type]
+    session.cycle(0.02, None)
     rx = CODEC.receiver(None)
-    decoded = [rx.unpack(f.arbitration_id, f.data) for f in link.commands(0.02, None)]
+    decoded = [rx.unpack(m.arbitration_id, m.data) for m in bus.take()]
     assert decoded[0][0] == "DRV1_CMD" and decoded[0][1][1] == DriveMode.TORQUE
     assert decoded[0][1][0] == pytest.approx(0.02, abs=1e-4)
     assert decoded[1][0] == "DRV2_CMD" and decoded[1][1][1] == DriveMode.DISABLE
+    # the mode travels in the commands: nothing asked apart, then the first heartbeat
+    assert [name for name, _ in decoded[2:]] == ["CTRL_HEARTBEAT"]
 
 
 @pytest.mark.parametrize("stuck", [True, False])
@@ -348,12 +380,12 @@ def test_disarm_estops_an_axis_that_stays_in_closed_loop(stuck: bool) -> None:
         can.Bus(interface="virtual", channel=channel) as ours,
         can.Bus(interface="virtual", channel=channel) as rig,
     ):
-        link = OdriveLink((1, 2))
+        link = drive_link(ODRIVE, CODEC)
         session = BusSession(ours, CODEC, ODRIVE, link)
-        link.commands(0.0, 0.0)  # both were armed by the jog
+        link.requests(DriveMode.TORQUE, DriveMode.TORQUE)  # both were armed by the jog
         state = AxisState.CLOSED_LOOP_CONTROL if stuck else AxisState.IDLE
-        for node in (1, 2):
-            link.receive(od.frame_id(node, OdriveCmd.HEARTBEAT), od.heartbeat(0, state))
+        for index in (0, 1):
+            link.report(index, od.heartbeat(0, state))
         t0 = time.monotonic()
         session.disarm()
         took = time.monotonic() - t0
@@ -365,14 +397,14 @@ def test_disarm_estops_an_axis_that_stays_in_closed_loop(stuck: bool) -> None:
     estops = {od.frame_id(n, OdriveCmd.ESTOP) for n in (1, 2)}
     if stuck:
         assert estops <= set(heard) and CODEC.frame_id("ESTOP") in heard
-        assert took >= OdriveLink.disarm_window_s - 0.01  # waited for the next Heartbeats
+        assert took >= link.profile.confirm_s - 0.01  # waited for the next Heartbeats
     else:
         assert not estops & set(heard)
-        assert took < OdriveLink.disarm_window_s
+        assert took < link.profile.confirm_s
 
 
 def test_encoder_estimates_are_required_at_the_loop_rate_when_they_are_the_reading() -> None:
-    from dadhil.app.check import AxisObservation, judge_estimates
+    from dadhil.app.check_passive import AxisObservation, judge_estimates
 
     window = 2.0
     default_rate = AxisObservation(node_id=1, estimates=200)  # the firmware's 10 ms

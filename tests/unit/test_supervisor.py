@@ -78,14 +78,18 @@ class Rig:
 
     def heartbeats(self, out: Output) -> list[ControllerState]:
         return [
-            ControllerState(self.values(f.frame_id, f.data)[0])
+            ControllerState(self.values(f.arbitration_id, f.data)[0])
             for f in out.frames
-            if f.frame_id == self.rx_id("CTRL_HEARTBEAT")
+            if f.arbitration_id == self.rx_id("CTRL_HEARTBEAT")
         ]
 
     def estops(self, out: Output) -> list[tuple[int, int]]:
         fid = self.rx_id("ESTOP")
-        return [tuple(self.values(f.frame_id, f.data)) for f in out.frames if f.frame_id == fid]
+        return [
+            tuple(self.values(f.arbitration_id, f.data))
+            for f in out.frames
+            if f.arbitration_id == fid
+        ]
 
     @staticmethod
     def rx_id(name: str) -> int:

@@ -36,7 +36,7 @@ def split(out: Output) -> list[tuple[int, int, bytes]]:
     frames = [*(out.commands or ()), *out.frames]
     got = []
     for f in frames:
-        node, cmd = odrive.split_id(f.frame_id)
+        node, cmd = odrive.split_id(f.arbitration_id)
         if node in NODES:
             got.append((node, cmd, f.data))
     return got

@@ -246,9 +246,9 @@ def _lockstep(
             out = sup.on_frame(t, msg.arbitration_id, msg.data)
             if out.commands is not None:
                 for frame in out.commands:
-                    send(ctl_bus, frame.frame_id, frame.data)
+                    send(ctl_bus, frame.arbitration_id, frame.data)
             for frame in out.frames:
-                send(ctl_bus, frame.frame_id, frame.data)
+                send(ctl_bus, frame.arbitration_id, frame.data)
             msg = ctl_bus.recv(0)
 
     def emulator_turn() -> None:
@@ -263,7 +263,7 @@ def _lockstep(
     # As the lockstep emulator starts: the controller's first frame (its INIT
     # heartbeat), then the frames of period 0.
     for frame in sup.start(0.0).frames:
-        send(ctl_bus, frame.frame_id, frame.data)
+        send(ctl_bus, frame.arbitration_id, frame.data)
     first = emu_bus.recv(1.0)
     if first is None:
         raise RuntimeError("the calibration's bus lost the controller's first frame")

@@ -172,7 +172,7 @@ def rerun(path: str | os.PathLike[str], scenario: Scenario | None = None) -> Rer
             out = sup.on_frame(t, msg.arbitration_id, msg.data, t)
             fed += 1
             if out.cycle is not None and out.commands is not None and sup.phase is not Phase.SAFE:
-                values = [decode(frame.frame_id, frame.data) for frame in out.commands]
+                values = [decode(frame.arbitration_id, frame.data) for frame in out.commands]
                 pending = (out.cycle.k, values)
         elif msg.arbitration_id in cmd_ids and pending is not None:
             try:

@@ -311,12 +311,12 @@ class ControlLoop:
                         self._telemetry(out)
             for frame in out.frames:
                 msg = can.Message(
-                    arbitration_id=frame.frame_id, is_extended_id=False, data=frame.data
+                    arbitration_id=frame.arbitration_id, is_extended_id=False, data=frame.data
                 )
                 before = time.time()
                 send(msg, timeout)
                 if self.recorder is not None:
-                    self.recorder.sent(before, frame.frame_id, frame.data)
+                    self.recorder.sent(before, frame.arbitration_id, frame.data)
         except can.CanError as exc:
             if sup.phase is Phase.SAFE:
                 log.warning("SAFE frames could not be sent: %s", exc)

@@ -60,7 +60,7 @@ from typing import Any, NamedTuple
 
 from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
-from dadhil.node.drives import Frame, drive_profile
+from dadhil.node.drives import DriveLink, drive_profile
 from dadhil.node.limits import LimitRule, SensorCheck
 from dadhil.node.reading import CYCLE, HOLD, NO_READING, Read, Reading, source_ids
 from dadhil.protocol.codec import (
@@ -72,6 +72,7 @@ from dadhil.protocol.codec import (
     FrameError,
     Node,
 )
+from dadhil.protocol.frame import Frame
 
 log = logging.getLogger("dadhil.node")
 
@@ -201,7 +202,6 @@ class Output(NamedTuple):
 
 NOTHING = Output()
 _new = tuple.__new__
-_WIRE_MODE = {mode: int(mode) for mode in DriveMode}
 
 BUSY_ENCODER_LIMIT_S = 0.05
 
@@ -216,7 +216,7 @@ def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str
     rx = codec.receiver("CTRL")
     filters = rx.can_filters()
     if scenario is not None and scenario.drive.profile == "odrive":
-        fids = drive_profile(scenario, codec, rx).filters()
+        fids = drive_profile(scenario.drive, codec, rx).filters()
         fids += source_ids(scenario.drive)
         for fid in fids:
             filters.append({"can_id": fid, "can_mask": 0x7FF, "extended": False})
@@ -290,14 +290,14 @@ class Supervisor:
         # write: the drive profile (docs/design.md §4.7): what the commands, the drives'
         # reports and the arming look like on the bus; nothing else depends on it.
         self.profile = scenario.drive.profile
-        self.drives = drive_profile(scenario, codec, self.rx)
-        self._asks_modes = self.drives.asks_modes
-        self._requested: list[DriveMode | None] = [None, None]  # the mode asked of each drive
-        self._pack1, self._pack2 = self.drives.pack
-        self.cmd_ids = self.drives.cmd_ids
+        self.drives = drives = DriveLink(drive_profile(scenario.drive, codec, self.rx))
+        self._asks_modes = drives.profile.asks_modes
+        self._pack1, self._pack2 = drives.profile.pack
+        self.cmd_ids = drives.profile.cmd_ids
+        report_ids = drives.profile.report_ids
         self._dispatch: dict[int, Callable[[float, bytes | bytearray], None]] = {
-            self.drives.report_ids[0]: self._report1,
-            self.drives.report_ids[1]: self._report2,
+            report_ids[0]: self._report1,
+            report_ids[1]: self._report2,
             codec.frame_id("ESTOP"): self._estop_frame,
         }
         self._ramp_cycles = max(1, round(options.ramp_s / self.period))
@@ -307,9 +307,7 @@ class Supervisor:
         self.phase = Phase.INIT
         self.safe: Safe | None = None
         self.done = False  # the run is over (STOPPED, or SAFE complete)
-        self.drive_state = [DriveState.BOOT, DriveState.BOOT]
-        self.drive_fault = [0, 0]  # the last report's fault bits (DriveFault; ODrive: axis error)
-        self.drive_seen = [False, False]
+        self.drive_state = self.drives.state  # the drives' last reports (the link's lists)
         self.estop_sent = False
         self.started_at: float | None = None
         self._rejects: deque[float] = deque()
@@ -443,7 +441,7 @@ class Supervisor:
             and t - first > opt.arm_timeout_s
         ):
             states = ", ".join(
-                f"DRV{i + 1} {s.name if self.drive_seen[i] else 'silent'}"
+                f"DRV{i + 1} {s.name if self.drives.seen[i] else 'silent'}"
                 for i, s in enumerate(self.drive_state)
             )
             self._enter_safe(
@@ -548,13 +546,10 @@ class Supervisor:
     def _report(self, t: float, index: int, data: bytes | bytearray) -> None:
         """A drive's report (DRVn_STATUS, an ODrive Heartbeat): its state; FAULT is SAFE."""
         try:
-            report = self.drives.read(index, data)
+            report = self.drives.report(index, data)
         except FrameError as exc:
-            self._reject(t, self.drives.report_names[index], exc)
+            self._reject(t, self.drives.profile.report_names[index], exc)
             return
-        self.drive_state[index] = report.state
-        self.drive_fault[index] = report.fault
-        self.drive_seen[index] = True
         if report.state is DriveState.FAULT and self.phase in (Phase.READY, Phase.RUNNING):
             self._enter_safe(t, SafeCause.DRIVE_FAULT, report.detail)
 
@@ -690,31 +685,10 @@ class Supervisor:
     # ----------------------------------------------------------------- writing
 
     def _commands(self, tau1: float, tau2: float, mode1: DriveMode, mode2: DriveMode) -> None:
-        ids = self.cmd_ids
-        wire = _WIRE_MODE  # the packers want plain ints: an IntEnum costs them ~7 us
-        self._p.commands = (
-            Frame(ids[0], self._pack1(tau1, wire[mode1])),
-            Frame(ids[1], self._pack2(tau2, wire[mode2])),
-        )
+        self._p.commands = self.drives.commands(tau1, tau2, mode1, mode2)
         self._held = (tau1, tau2, mode1, mode2)
-        if self._asks_modes:
-            for index, mode in ((0, mode1), (1, mode2)):
-                if mode is not self._requested[index]:
-                    self._request_axis(index, mode)
-
-    def _request_axis(self, index: int, mode: DriveMode) -> None:
-        """Ask drive ``index`` for ``mode`` (a profile that asks apart from the commands:
-        the ODrive's closed loop for TORQUE, IDLE for DISABLE), and remember it."""
-        self._p.frames.extend(self.drives.request(index, mode))
-        self._requested[index] = mode
-
-    def _axis_requests_again(self) -> None:
-        """With each heartbeat: ask an axis again that does not report what it was asked."""
-        for index in (0, 1):
-            want = self._requested[index]
-            state = self.drive_state[index]
-            if want is not None and (want is DriveMode.TORQUE) != (state is DriveState.ARMED):
-                self._request_axis(index, want)
+        if self._asks_modes:  # after the commands (an ODrive axis arms on the next torque)
+            self._p.frames.extend(self.drives.requests(mode1, mode2))
 
     def _hold(self) -> None:
         """The last commands again (fresh counters): a period without a control step."""
@@ -725,8 +699,8 @@ class Supervisor:
             Frame(self._hb.frame_id, self._hb.pack(int(HEARTBEAT_STATE[self.phase])))
         )
         self._last_hb = t
-        if self._asks_modes:
-            self._axis_requests_again()
+        if self._asks_modes:  # a drive that does not report what it was asked
+            self._p.frames.extend(self.drives.again())
 
     def _set_phase(self, t: float, phase: Phase) -> None:
         if phase is self.phase:
@@ -757,7 +731,7 @@ class Supervisor:
         if self._asks_modes:  # asked again with every disarm, not only the first
             for index in (0, 1):
                 if self.drive_state[index] is DriveState.ARMED:
-                    self._request_axis(index, DriveMode.DISABLE)
+                    self._p.frames.extend(self.drives.ask(index, DriveMode.DISABLE))
         self._p.frames.append(Frame(self._hb.frame_id, self._hb.pack(int(ControllerState.FAULT))))
         self._last_disarm = t
 
@@ -769,14 +743,14 @@ class Supervisor:
         if t >= self._last_disarm + self.period:
             self._disarm(t)
         if t - self.safe.t >= self.options.safe_window_s - 1e-9:
-            if not self.disarm_confirmed and not self.estop_sent:
+            if not self.drives.disarm_confirmed and not self.estop_sent:
                 log.warning(
                     "drives did not confirm the disarm within %.0f ms: ESTOP",
                     self.options.safe_window_s * 1e3,
                 )
                 data = self._estop.pack(int(Node.CTRL), int(self.estop_reason))
                 self._p.frames.append(Frame(self._estop.frame_id, data))
-                self._p.frames.extend(self.drives.estop_frames())  # ODrive: each axis's
+                self._p.frames.extend(self.drives.profile.estop_frames())  # ODrive: each axis's
                 self.estop_sent = True
             self.done = True
 
@@ -786,9 +760,3 @@ class Supervisor:
         if self.safe is not None and self.safe.cause in _LIMIT_CAUSE.values():
             return EstopReason.LIMIT
         return EstopReason.FAULT
-
-    @property
-    def disarm_confirmed(self) -> bool:
-        """Every drive that spoke reports it is not ARMED (and one spoke at all)."""
-        seen, state = self.drive_seen, self.drive_state
-        return any(seen) and all(not seen[i] or state[i] is not DriveState.ARMED for i in range(2))

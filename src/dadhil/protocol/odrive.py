@@ -58,6 +58,7 @@ import struct
 from typing import NamedTuple, TypeVar
 
 from dadhil.errors import ProtocolError
+from dadhil.protocol.frame import Frame
 from dadhil.protocol.codec import (
     DlcError,
     DriveState,
@@ -514,7 +515,7 @@ def parse_estop(data: bytes | bytearray, arbitration_id: int | None = None) -> N
 # ------------------------------------------------- a torque-mode master's use of the axes
 
 
-def axis_request(node_id: int, closed_loop: bool) -> list[tuple[int, bytes]]:
+def axis_request(node_id: int, closed_loop: bool) -> list[Frame]:
     """The frames that ask an axis for torque control or for rest, in order.
 
     Closed loop: Set_Controller_Mode (TORQUE_CONTROL, PASSTHROUGH: Set_Input_Torque
@@ -524,9 +525,9 @@ def axis_request(node_id: int, closed_loop: bool) -> list[tuple[int, bytes]]:
     out = []
     if closed_loop:
         mode = set_controller_mode(ControlMode.TORQUE_CONTROL, InputMode.PASSTHROUGH)
-        out.append((frame_id(node_id, OdriveCmd.SET_CONTROLLER_MODE), mode))
+        out.append(Frame(frame_id(node_id, OdriveCmd.SET_CONTROLLER_MODE), mode))
     state = AxisState.CLOSED_LOOP_CONTROL if closed_loop else AxisState.IDLE
-    out.append((frame_id(node_id, OdriveCmd.SET_AXIS_STATE), set_axis_state(state)))
+    out.append(Frame(frame_id(node_id, OdriveCmd.SET_AXIS_STATE), set_axis_state(state)))
     return out
 
 
