@@ -13,6 +13,7 @@ from __future__ import annotations
 import pytest
 from test_supervisor import COUNTS0, SCENARIO, Rig, T  # type: ignore[import-not-found]
 
+from dadhil.config import Scenario
 from dadhil.node.supervisor import (
     NO_READING,
     Output,
@@ -139,10 +140,13 @@ def test_an_axis_error_is_a_drive_fault_and_safe_sets_the_axes_idle_then_estop()
     assert sorted(estops) == [3, 5] and b.sup.estop_sent
 
 
-def test_the_odrive_filters_pass_the_axes_heartbeats() -> None:
-    from dadhil.node.supervisor import can_filters
+def can_filters(scenario: Scenario) -> list[dict]:
+    """The filters the node's shells open the bus with."""
+    return Supervisor(scenario, SupervisorOptions(duration_s=1.0), codec=CODEC).can_filters
 
-    ids = {f["can_id"] for f in can_filters(CODEC, ODRIVE)}
+
+def test_the_odrive_filters_pass_the_axes_heartbeats() -> None:
+    ids = {f["can_id"] for f in can_filters(ODRIVE)}
     assert {odrive.frame_id(n, OdriveCmd.HEARTBEAT) for n in NODES} <= ids
     assert CODEC.frame_id("ENC_POS") in ids
 
@@ -241,14 +245,12 @@ def test_with_the_motor_source_enc_pos_is_only_a_witness() -> None:
 
 
 def test_the_motor_source_filters_pass_the_estimates() -> None:
-    from dadhil.node.supervisor import can_filters
-
-    ids = {f["can_id"] for f in can_filters(CODEC, ODRIVE.with_drive(angle_source="motor"))}
+    ids = {f["can_id"] for f in can_filters(ODRIVE.with_drive(angle_source="motor"))}
     assert {odrive.frame_id(n, EST) for n in NODES} <= ids
-    ids1 = {f["can_id"] for f in can_filters(CODEC, ODRIVE.with_drive(angle_source="motor1"))}
+    ids1 = {f["can_id"] for f in can_filters(ODRIVE.with_drive(angle_source="motor1"))}
     assert odrive.frame_id(3, EST) in ids1 and odrive.frame_id(5, EST) not in ids1
     assert not {odrive.frame_id(n, EST) for n in NODES} & {
-        f["can_id"] for f in can_filters(CODEC, ODRIVE)
+        f["can_id"] for f in can_filters(ODRIVE)
     }  # the load source does not read them
 
 

@@ -313,10 +313,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         cpu=args.cpu,
         encoder_may_skip=args.encoder_skips,
     )
-    from dadhil.node.supervisor import can_filters
-    from dadhil.protocol.codec import Codec
+    from dadhil.node.supervisor import Supervisor
 
-    kwargs = {"can_filters": can_filters(Codec.load(), scenario), **_controller_bus_kwargs(args)}
+    supervisor = Supervisor(scenario, options.supervisor)  # the node, built once
+    kwargs = {"can_filters": supervisor.can_filters, **_controller_bus_kwargs(args)}
     bus = open_bus(args.interface, args.channel, args.bitrate, **kwargs)
     with contextlib.ExitStack() as stack:
         telemetry = None
@@ -337,7 +337,14 @@ def cmd_run(args: argparse.Namespace) -> int:
             )
         try:
             recorder = open_recorder(record, scenario, args.channel)
-            loop = run_controller(bus, scenario, options, telemetry=telemetry, recorder=recorder)
+            loop = run_controller(
+                bus,
+                scenario,
+                options,
+                supervisor=supervisor,
+                telemetry=telemetry,
+                recorder=recorder,
+            )
         finally:
             bus.shutdown()
     assert loop.summary is not None
@@ -410,7 +417,8 @@ def cmd_hil(args: argparse.Namespace) -> int:
         raise DadhilError("--adapter puts an emulated adapter on the private bus: not with -i/-c")
     scenario = _run_scenario(args)
     # The whole fault plan, checked as the emulator will check it, before any process starts.
-    plan_faults(scenario, args.fault or (), Codec.load().messages)
+    codec = Codec.load()
+    plan_faults(scenario, args.fault or (), codec.messages)
     opts = HilOptions(
         scenario=scenario,
         duration_s=args.duration,
@@ -426,7 +434,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         record=record,
         adapter=args.adapter,
     )
-    summary = run_hil(opts).summary
+    summary = run_hil(opts, codec).summary
     title = f"dadhil hil: {summary.loop.scenario} ({summary.timing})"
     return _finish(args, title, summary.to_dict())
 

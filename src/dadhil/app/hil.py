@@ -37,7 +37,7 @@ from dadhil.config import Scenario, dump_scenario
 from dadhil.errors import DadhilError
 from dadhil.node.loop import LoopOptions, run_controller
 from dadhil.node.records import CycleLog, LoopSummary
-from dadhil.node.supervisor import can_filters
+from dadhil.node.supervisor import Supervisor
 from dadhil.protocol.codec import Codec
 from firmware_sim.summary import EmulatorSummary
 
@@ -280,8 +280,12 @@ class HilResult:
         return self.summary.cause
 
 
-def run_hil(opts: HilOptions) -> HilResult:
-    """Run the HIL demo; ``result.cause`` says why it ended in SAFE, if it did."""
+def run_hil(opts: HilOptions, codec: Codec | None = None) -> HilResult:
+    """Run the HIL demo; ``result.cause`` says why it ended in SAFE, if it did.
+
+    ``codec``: the DBC the caller loaded already (the controller's; the emulator
+    process loads its own).
+    """
     scenario = opts.scenario
     timeout_ms: float | None
     if opts.encoder_timeout_ms is not None:
@@ -311,7 +315,8 @@ def run_hil(opts: HilOptions) -> HilResult:
         scenario_file = work / "scenario.toml"
         scenario_file.write_text(dump_scenario(scenario))
         env = dict(os.environ)
-        bus_kwargs = {"can_filters": can_filters(Codec.load(), scenario), **opts.bus_kwargs}
+        supervisor = Supervisor(scenario, options.supervisor, codec=codec)  # built once
+        bus_kwargs = {"can_filters": supervisor.can_filters, **opts.bus_kwargs}
         if opts.interface is None:
             interface, channel = "unixcan", "hil"
             # A Unix socket path has at most 107 bytes: keep the bus directory short.
@@ -364,6 +369,7 @@ def run_hil(opts: HilOptions) -> HilResult:
                     bus,
                     scenario,
                     options,
+                    supervisor=supervisor,
                     telemetry=None if telemetry is None else str(telemetry),
                     peer_alive=lambda: child.poll() is None,
                     recorder=recorder,

@@ -162,7 +162,7 @@ class ControlLoop:
         clock = time.perf_counter
         # Only our IDs reach recv: in the kernel on SocketCAN, in python-can elsewhere
         # (the shells also pass them at open, before anything can queue up).
-        filters = cast("can.typechecking.CanFilters", self.supervisor.scenario_can_filters)
+        filters = cast("can.typechecking.CanFilters", self.supervisor.can_filters)
         self.bus.set_filters(filters)
         self._drain()
         self._wall_offset = time.time() - clock()
@@ -460,6 +460,7 @@ def run_controller(
     scenario: Scenario,
     options: LoopOptions,
     *,
+    supervisor: Supervisor | None = None,
     telemetry: str | None = None,
     peer_alive: Callable[[], bool] | None = None,
     recorder: LoopRecorder | None = None,
@@ -468,13 +469,21 @@ def run_controller(
 
     ``telemetry``: a Unix socket path a monitor (``dadhil monitor --telemetry``)
     listens on; drawing never happens in this process. ``recorder``: records
-    the run (``--record``, ``--foxglove``) from its own thread. Returns the finished
+    the run (``--record``, ``--foxglove``) from its own process. ``supervisor``: the
+    node built by the caller (who opened the bus with its ``can_filters``); by
+    default one is built from ``scenario`` and ``options``. Returns the finished
     loop: ``.summary`` is the :class:`LoopSummary` (its ``cause`` says why it
     went SAFE), ``.log`` the per-cycle records.
     """
     sender = Telemetry(telemetry) if telemetry else None
     loop = ControlLoop(
-        bus, scenario, options, peer_alive=peer_alive, telemetry=sender, recorder=recorder
+        bus,
+        scenario,
+        options,
+        supervisor=supervisor,
+        peer_alive=peer_alive,
+        telemetry=sender,
+        recorder=recorder,
     )
     for warning in apply_realtime(options.rt_priority, options.cpu):
         print(f"dadhil: warning: {warning}", file=sys.stderr)

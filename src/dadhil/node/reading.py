@@ -22,7 +22,7 @@ import math
 from collections.abc import Callable
 from typing import NamedTuple
 
-from dadhil.config import DriveConfig, Scenario
+from dadhil.config import Scenario
 from dadhil.protocol import odrive
 from dadhil.protocol.codec import Codec, CounterJumpError, FrameError, Receiver, SignalValueError
 
@@ -58,15 +58,6 @@ class Read(NamedTuple):
 
 
 Handler = Callable[[float, bytes | bytearray, float | None], Read]
-
-
-def source_ids(drive: DriveConfig) -> list[int]:
-    """The frames beyond ENC_POS that carry the reading: the ODrive axes' estimates of a
-    motor-side source (drive 1's; ``motor``: drive 2's too), none for ``load``."""
-    nodes = {"load": (), "motor1": (drive.odrive_node1,)}.get(
-        drive.angle_source, (drive.odrive_node1, drive.odrive_node2)
-    )
-    return [odrive.frame_id(n, odrive.OdriveCmd.GET_ENCODER_ESTIMATES) for n in nodes]
 
 
 class Reading:

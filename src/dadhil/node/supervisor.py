@@ -62,7 +62,7 @@ from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
 from dadhil.node.drives import DriveLink, drive_profile
 from dadhil.node.limits import LimitRule, SensorCheck
-from dadhil.node.reading import CYCLE, HOLD, NO_READING, Read, Reading, source_ids
+from dadhil.node.reading import CYCLE, HOLD, NO_READING, Read, Reading
 from dadhil.protocol.codec import (
     Codec,
     ControllerState,
@@ -206,23 +206,6 @@ _new = tuple.__new__
 BUSY_ENCODER_LIMIT_S = 0.05
 
 
-def can_filters(codec: Codec, scenario: Scenario | None = None) -> list[dict[str, Any]]:
-    """python-can ``can_filters`` passing exactly what the node reads (its CTRL receiver).
-
-    Give them when the bus is opened (in the kernel on SocketCAN): a busy bus
-    would otherwise fill the node's receive queue before its first cycle. With
-    the ``odrive`` drive profile, the two axes' heartbeats too.
-    """
-    rx = codec.receiver("CTRL")
-    filters = rx.can_filters()
-    if scenario is not None and scenario.drive.profile == "odrive":
-        fids = drive_profile(scenario.drive, codec, rx).filters()
-        fids += source_ids(scenario.drive)
-        for fid in fids:
-            filters.append({"can_id": fid, "can_mask": 0x7FF, "extended": False})
-    return filters
-
-
 class _Pending:
     """Frames and phase changes gathered while one event is handled."""
 
@@ -286,7 +269,6 @@ class Supervisor:
         self.load_witness: list[tuple[int, int]] = []  # (k, ENC_POS counts) per RUNNING cycle
         self._hb = codec.encoder("CTRL_HEARTBEAT")
         self._estop = codec.encoder("ESTOP")
-        self.scenario_can_filters = can_filters(codec, scenario)
         # write: the drive profile (docs/design.md §4.7): what the commands, the drives'
         # reports and the arming look like on the bus; nothing else depends on it.
         self.profile = scenario.drive.profile
@@ -295,6 +277,15 @@ class Supervisor:
         self._pack1, self._pack2 = drives.profile.pack
         self.cmd_ids = drives.profile.cmd_ids
         report_ids = drives.profile.report_ids
+        # python-can can_filters passing exactly what the node reads: its CTRL receiver's
+        # IDs, and the drive profile's and the angle source's beyond the DBC. The shells
+        # give them when the bus is opened (in the kernel on SocketCAN): a busy bus would
+        # otherwise fill the node's receive queue before its first cycle.
+        self.can_filters: list[dict[str, Any]] = self.rx.can_filters() + [
+            {"can_id": fid, "can_mask": 0x7FF, "extended": False}
+            for fid in (*drives.profile.filters(), *reading.handlers)
+            if fid != reading.enc_id
+        ]
         self._dispatch: dict[int, Callable[[float, bytes | bytearray], None]] = {
             report_ids[0]: self._report1,
             report_ids[1]: self._report2,

@@ -58,7 +58,6 @@ import struct
 from typing import NamedTuple, TypeVar
 
 from dadhil.errors import ProtocolError
-from dadhil.protocol.frame import Frame
 from dadhil.protocol.codec import (
     DlcError,
     DriveState,
@@ -66,6 +65,7 @@ from dadhil.protocol.codec import (
     SignalValueError,
     UnknownIdError,
 )
+from dadhil.protocol.frame import Frame
 
 __all__ = [
     "CMD_BITS",
