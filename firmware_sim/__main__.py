@@ -44,21 +44,19 @@ from typing import Any
 
 import can
 
-from dadhil.bus.shell import (
+from dadhil.bus.shell import apply_realtime, install_stop_handlers, open_bus
+from dadhil.config import Scenario, fault_help, load_scenario
+from dadhil.errors import ConfigError, DadhilError
+from dadhil.options import (
     EXIT_FAULT,
     EXIT_OK,
     EXIT_USAGE,
     OneLineParser,
     add_bus_arguments,
     add_host_arguments,
-    apply_realtime,
     bus_kwargs,
-    install_stop_handlers,
     number,
-    open_bus,
 )
-from dadhil.config import Scenario, fault_help, load_scenario
-from dadhil.errors import ConfigError, DadhilError
 from dadhil.protocol.codec import Codec
 from firmware_sim.emulator import (
     DEFAULT_ODRIVE_NODES,

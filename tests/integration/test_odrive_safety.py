@@ -28,7 +28,7 @@ from pathlib import Path
 import can
 import pytest
 
-from dadhil.bus.shell import EXIT_FAULT
+from dadhil.options import EXIT_FAULT
 from dadhil.protocol import odrive as od
 from dadhil.protocol.codec import Codec, ControllerState
 from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd

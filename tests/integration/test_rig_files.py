@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from dadhil.bus.shell import apply_rig_bus
+from dadhil.app.cmdline import with_rig_bus
 from dadhil.config import load_scenario
 
 pytestmark = pytest.mark.integration
@@ -54,7 +54,7 @@ def test_a_rig_file_names_its_bus_and_its_profile(path: Path) -> None:
 
 
 def _args(*argv: str) -> argparse.Namespace:
-    from dadhil.bus.shell import add_bus_arguments
+    from dadhil.options import add_bus_arguments
 
     p = argparse.ArgumentParser()
     add_bus_arguments(p)
@@ -63,18 +63,19 @@ def _args(*argv: str) -> argparse.Namespace:
 
 def test_the_command_line_wins_over_the_rig_bus() -> None:
     rig = load_scenario(str(ROOT / "rigs" / "slcan-odrive.toml")).bus
-    a = _args()
-    apply_rig_bus(a, rig)
+    given = _args()
+    a = with_rig_bus(given, rig)
     assert (a.interface, a.channel, a.bitrate) == ("slcan", "/dev/ttyACM0", 1_000_000)
+    assert (given.interface, given.bus_kwargs) == (None, [])  # the command line's are kept
     assert a.bus_kwargs == ["sleep_after_open=0.5"]
     # The same interface: the file fills what is left out, the command line's kwargs last.
     a = _args("-c", "/dev/ttyUSB1", "--bus-kwargs", "sleep_after_open=0")
-    apply_rig_bus(a, rig)
+    a = with_rig_bus(a, rig)
     assert (a.interface, a.channel) == ("slcan", "/dev/ttyUSB1")
     assert a.bus_kwargs == ["sleep_after_open=0.5", "sleep_after_open=0"]
     # Another interface: the file's bus is not this bus at all.
     a = _args("-i", "unixcan", "-c", "bench0")
-    apply_rig_bus(a, rig)
+    a = with_rig_bus(a, rig)
     assert (a.interface, a.channel, a.bitrate, a.bus_kwargs) == ("unixcan", "bench0", None, [])
 
 

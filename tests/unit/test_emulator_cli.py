@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from dadhil.bus.shell import bus_kwargs
+from dadhil.options import bus_kwargs
 from firmware_sim.__main__ import build_parser, main
 from firmware_sim.summary import EmulatorSummary
 

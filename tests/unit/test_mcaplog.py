@@ -36,8 +36,8 @@ from mcap_ros2.decoder import DecoderFactory
 from dadhil.app import logtool
 from dadhil.bus import mcaplog
 from dadhil.bus.mcaplog import McapLogError, McapReader, McapWriter
-from dadhil.bus.shell import EXIT_USAGE, OneLineParser
 from dadhil.errors import ConfigError, DadhilError
+from dadhil.options import EXIT_USAGE, OneLineParser
 from dadhil.protocol.codec import Codec, default_dbc_path
 
 T0 = 1_765_000_000.123456  # an epoch time of today's magnitude

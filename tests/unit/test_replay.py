@@ -33,7 +33,7 @@ from dadhil.app.replay import (
     senders_of,
 )
 from dadhil.bus.mcaplog import McapLogError, McapWriter, ns_from_timestamp
-from dadhil.bus.shell import EXIT_USAGE, OneLineParser
+from dadhil.options import EXIT_USAGE, OneLineParser
 from dadhil.protocol.codec import Codec
 
 MS = 1_000_000

@@ -124,7 +124,7 @@ import json
 import logging
 import signal
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -137,20 +137,12 @@ from dadhil.app.check_passive import (
     listen,
     odrive_nodes,
 )
+from dadhil.app.cmdline import command_main, with_rig_bus
 from dadhil.app.verdict import Verdict, overall, render, to_json
-from dadhil.bus.shell import (
-    EXIT_FAULT,
-    EXIT_OK,
-    EXIT_USAGE,
-    OneLineParser,
-    add_bus_arguments,
-    apply_rig_bus,
-    bus_kwargs,
-    number,
-    open_bus,
-)
+from dadhil.bus.shell import open_bus
 from dadhil.config import load_scenario
-from dadhil.errors import ConfigError, DadhilError
+from dadhil.errors import ConfigError
+from dadhil.options import EXIT_FAULT, EXIT_OK, add_bus_arguments, bus_kwargs, number
 from dadhil.protocol.codec import (
     Codec,
 )
@@ -169,7 +161,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         raise CheckError("--torque-limit and --envelope-rad go with --jog")
     codec = Codec.load(args.dbc)
     check_profile(scenario, codec)
-    apply_rig_bus(args, scenario.bus)  # a rig file's [bus]: what the command line leaves out
+    args = with_rig_bus(args, scenario.bus)  # a rig file's [bus]: what the command line leaves out
     bitrate = int(args.bitrate or DEFAULT_BITRATE)
     bus = open_bus(args.interface, args.channel, args.bitrate, **bus_kwargs(args.bus_kwargs))
     profile = scenario.drive.profile
@@ -268,17 +260,8 @@ def add_check_command(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dadhil.app.check ...``: ``dadhil check`` before the CLI has it."""
-    parser = OneLineParser(prog="dadhil")
-    add_check_command(parser.add_subparsers(dest="command", parser_class=OneLineParser))
-    args = parser.parse_args(["check", *(sys.argv[1:] if argv is None else argv)])
-    logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="dadhil: %(message)s")
-    func: Callable[[argparse.Namespace], int] = args.func
-    try:
-        return func(args)
-    except DadhilError as exc:
-        print(f"dadhil: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+    """``python -m dadhil.app.check ...``: ``dadhil check ...``, as the CLI runs it."""
+    return command_main("check", add_check_command, argv)
 
 
 if __name__ == "__main__":

@@ -16,21 +16,19 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import logging
 import os
 import sys
 import tempfile
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 from dadhil import __version__
+from dadhil.app.cmdline import DelayedProgress, run_command, with_rig_bus
 from dadhil.app.logtool import add_log_commands
 from dadhil.app.recording import (
     add_record_arguments,
@@ -38,18 +36,7 @@ from dadhil.app.recording import (
     open_recorder,
     record_options,
 )
-from dadhil.bus.shell import (
-    EXIT_FAULT,
-    EXIT_USAGE,
-    OneLineParser,
-    add_bus_arguments,
-    add_host_arguments,
-    apply_rig_bus,
-    bus_kwargs,
-    number,
-    open_bus,
-    remember_interrupts,
-)
+from dadhil.bus.shell import open_bus, remember_interrupts
 from dadhil.config import (
     ANGLE_SOURCES,
     Scenario,
@@ -58,51 +45,14 @@ from dadhil.config import (
     load_scenario,
 )
 from dadhil.errors import ConfigError, DadhilError
-
-
-class DelayedProgress:
-    """A progress bar that appears only once a run has taken about a second.
-
-    Short runs stay silent; it draws on stderr and only when that is a terminal.
-    """
-
-    def __init__(self, enabled: bool = True, delay_s: float = 1.0) -> None:
-        self._console = Console(stderr=True)
-        self._enabled = enabled and self._console.is_terminal
-        self._delay = delay_s
-        self._t0 = time.monotonic()
-        self._progress: Progress | None = None
-        self._tasks: dict[str, TaskID] = {}
-
-    def update(self, label: str, fraction: float) -> None:
-        if not self._enabled:
-            return
-        if self._progress is None:
-            if time.monotonic() - self._t0 < self._delay:
-                return
-            self._progress = Progress(
-                TextColumn("{task.description}"),
-                BarColumn(),
-                TextColumn("{task.percentage:>3.0f}%"),
-                TimeRemainingColumn(),
-                console=self._console,
-                transient=True,
-            )
-            self._progress.start()
-        if label not in self._tasks:
-            self._tasks[label] = self._progress.add_task(label, total=1.0)
-        self._progress.update(self._tasks[label], completed=fraction)
-
-    def close(self) -> None:
-        if self._progress is not None:
-            self._progress.stop()
-
-    def __enter__(self) -> DelayedProgress:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
+from dadhil.options import (
+    EXIT_FAULT,
+    OneLineParser,
+    add_bus_arguments,
+    add_host_arguments,
+    bus_kwargs,
+    number,
+)
 
 PAPER_TARGETS = {  # the design targets on the packaged `paper` scenario (README)
     "rmse_rad": 0.008,
@@ -301,7 +251,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from dadhil.node.loop import LoopOptions, run_controller
 
     scenario = _run_scenario(args)
-    apply_rig_bus(args, scenario.bus)
+    args = with_rig_bus(args, scenario.bus)
     _check_run_args(args)
     _check_outputs(args)
     record = record_options(args)
@@ -618,23 +568,6 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def _configure_logging(*, quiet: bool) -> None:
-    """Warnings as ``dadhil: ...`` lines on stderr (errors only with --quiet).
-
-    A bus's own notes (a sequence gap, a peer that does not read) are counted in
-    the summaries; they are not news for a person watching a run.
-    """
-    logging.basicConfig(
-        level=logging.ERROR if quiet else logging.WARNING,
-        stream=sys.stderr,
-        format="dadhil: %(message)s",
-    )
-    logging.getLogger("dadhil.bus").setLevel(logging.ERROR)
-    # A log file's own problems (a cut recording, read to its last complete chunk) are
-    # news: the reader says so once.
-    logging.getLogger("dadhil.bus.mcaplog").setLevel(logging.WARNING)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     restore = remember_interrupts()  # a Ctrl-C while the command starts is never lost
     try:
@@ -649,21 +582,7 @@ def _main(args_list: list[str]) -> int:
 
         return int(emulator_main(args_list[1:], prog="dadhil emulate"))
     parser = build_parser(args_list[0] if args_list else "")
-    args = parser.parse_args(args_list)
-    _configure_logging(quiet=getattr(args, "quiet", False))
-    func: Callable[[argparse.Namespace], int] = args.func
-    try:
-        return func(args)
-    except DadhilError as exc:
-        print(f"dadhil: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("dadhil: interrupted", file=sys.stderr)
-        return 130
-    except OSError as exc:
-        where = f" {exc.filename}" if exc.filename else ""
-        print(f"dadhil: error:{where} {exc.strerror or exc}", file=sys.stderr)
-        return EXIT_USAGE
+    return run_command(parser.parse_args(args_list))
 
 
 if __name__ == "__main__":

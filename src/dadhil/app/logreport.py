@@ -62,6 +62,7 @@ import numpy as np
 from mcap.records import Attachment, Channel, Message, Metadata
 from numpy.typing import NDArray
 
+from dadhil.app.cmdline import command_main
 from dadhil.app.logtool import log_info
 from dadhil.app.report import (
     _figure,
@@ -680,9 +681,7 @@ def add_report_command(subparsers: argparse._SubParsersAction) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m dadhil.app.logreport ...``: ``dadhil report ...``, as the CLI runs it."""
-    from dadhil.app.cli import main as cli_main
-
-    return cli_main(["report", *(sys.argv[1:] if argv is None else argv)])
+    return command_main("report", add_report_command, argv)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,7 @@ from mcap.reader import SeekingReader
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
 from dadhil.bus.mcaplog import MAGIC, McapFile, McapLogError, McapScan, open_log, scan
-from dadhil.bus.shell import OneLineParser
+from dadhil.options import OneLineParser
 
 _FOOTER_AND_MAGIC = 1 + 8 + 8 + 8 + 4 + len(MAGIC)
 _FOOTER_OPCODE = 0x02

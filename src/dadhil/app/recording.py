@@ -268,7 +268,7 @@ class _Counter(can.Listener):
 
 def cmd_record(args: argparse.Namespace) -> int:
     from dadhil.app.report import check_output_file
-    from dadhil.bus.shell import bus_kwargs
+    from dadhil.options import bus_kwargs
 
     check_output_file(Path(args.file), "recording", (".mcap",))
     result = record_bus(
@@ -290,7 +290,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def add_record_command(subparsers: argparse._SubParsersAction) -> None:
-    from dadhil.bus.shell import add_bus_arguments, number
+    from dadhil.options import add_bus_arguments, number
 
     p = subparsers.add_parser(
         "record",

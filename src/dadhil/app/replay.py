@@ -84,18 +84,12 @@ from typing import Any
 import can
 import numpy as np
 
+from dadhil.app.cmdline import command_main
 from dadhil.bus.mcaplog import McapLogError, McapReader, open_log, scan
-from dadhil.bus.shell import (
-    EXIT_OK,
-    add_bus_arguments,
-    bus_kwargs,
-    install_stop_handlers,
-    lower_timer_slack,
-    number,
-    open_bus,
-)
+from dadhil.bus.shell import install_stop_handlers, lower_timer_slack, open_bus
 from dadhil.bus.timing import summary_us
 from dadhil.errors import BusError, DadhilError
+from dadhil.options import EXIT_OK, add_bus_arguments, bus_kwargs, number
 from dadhil.protocol.codec import SOURCE_SIGNAL, Codec, MessageSpec
 
 __all__ = [
@@ -621,10 +615,8 @@ def add_replay_command(subparsers: argparse._SubParsersAction) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m dadhil.app.replay ...``: ``dadhil replay ...`` (the CLI's errors, exit codes)."""
-    from dadhil.app.cli import main as cli_main
-
-    return cli_main(["replay", *(sys.argv[1:] if argv is None else argv)])
+    """``python -m dadhil.app.replay ...``: ``dadhil replay ...``, as the CLI runs it."""
+    return command_main("replay", add_replay_command, argv)
 
 
 if __name__ == "__main__":

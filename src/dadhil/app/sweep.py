@@ -682,7 +682,7 @@ def _check_out_dir(out: Path) -> None:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from dadhil.app.cli import DelayedProgress
+    from dadhil.app.cmdline import DelayedProgress
 
     out = Path(args.out)
     _check_out_dir(out)

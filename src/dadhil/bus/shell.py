@@ -2,149 +2,32 @@
 
 * :func:`open_bus`: any python-can bus, or one :class:`~dadhil.errors.BusError`
   naming the interface and channel;
-* :func:`add_bus_arguments` / :func:`bus_kwargs`: the bus options with
-  python-can's spelling (``-i/-c/-b``, ``--bus-kwargs KEY=VALUE ...`` as
-  ``python -m can.logger`` takes them);
-* :func:`add_host_arguments` / :func:`apply_realtime`: ``--rt-priority N``
-  (SCHED_FIFO) and ``--cpu N`` (affinity), applied where permitted;
+* :func:`apply_realtime`: ``--rt-priority N`` (SCHED_FIFO) and ``--cpu N``
+  (affinity), applied where permitted;
 * :func:`install_stop_handlers`: SIGINT and SIGTERM turned into one call, and
   :func:`remember_interrupts`: a Ctrl-C during the start is never lost;
-* :func:`die_with_parent`, :func:`lower_timer_slack`: the two ``prctl`` calls;
-* :class:`OneLineParser`: argparse whose usage errors are one line, exit 2.
+* :func:`die_with_parent`, :func:`lower_timer_slack`: the two ``prctl`` calls.
 
-No decisions of a node live here: only plumbing between a process and its host.
+No decisions of a node live here, and no command line (:mod:`dadhil.options` holds
+the options both nodes spell alike): only plumbing between a process and its host.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ctypes
-import math
 import os
 import signal
 import threading
-from collections.abc import Callable, Sequence
-from typing import Any, NoReturn
+from collections.abc import Callable
+from typing import Any
 
 import can
 
-from dadhil.errors import BusError, ConfigError
-
-EXIT_OK = 0
-EXIT_FAULT = 1  # a run that ended in SAFE (or a bus failure)
-EXIT_USAGE = 2  # bad input: one line on stderr
+from dadhil.errors import BusError
 
 PR_SET_PDEATHSIG = 1  # prctl(2)
 PR_SET_TIMERSLACK = 29
-
-
-def number(
-    lo: float = -math.inf,
-    hi: float = math.inf,
-    *,
-    lo_open: bool = False,
-    hi_open: bool = False,
-    integer: bool = False,
-) -> Callable[[str], float]:
-    """An argparse ``type``: a finite number in the interval, else one line naming the option.
-
-    ``nan``, ``inf`` and out-of-range values are refused where they are typed,
-    before anything starts (argparse adds the option's name to the message).
-    """
-
-    def parse(text: str) -> float:
-        try:
-            value: float = int(text) if integer else float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(
-                f"{text!r}: expected {'an integer' if integer else 'a number'}"
-            ) from None
-        if not math.isfinite(value):
-            raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number")
-        below = value < lo or (lo_open and value == lo)
-        above = value > hi or (hi_open and value == hi)
-        if below or above:
-            left, right = "(" if lo_open else "[", ")" if hi_open else "]"
-            raise argparse.ArgumentTypeError(
-                f"{text}: out of range, allowed {left}{lo:g}, {hi:g}{right}"
-            )
-        return value
-
-    parse.__name__ = "integer" if integer else "number"  # argparse names the type in errors
-    return parse
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse that reports a usage error as one line, ``prog: error: ...``, exit 2."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
-
-
-def add_bus_arguments(parser: argparse.ArgumentParser, *, required: bool = False) -> None:
-    """``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``, ``--bus-kwargs`` (python-can's)."""
-    group = parser.add_argument_group("bus (python-can conventions)")
-    group.add_argument(
-        "-i", "--interface", required=required, help="python-can interface, e.g. unixcan, socketcan"
-    )
-    group.add_argument(
-        "-c", "--channel", required=required, help="channel, e.g. bench0 (unixcan), vcan0, can0"
-    )
-    group.add_argument("-b", "--bitrate", type=number(1, 1e8, integer=True), help="bit rate, bit/s")
-    group.add_argument(
-        "--bus-kwargs",
-        nargs="+",
-        action="extend",  # given twice, both count (python-can's would keep the last)
-        default=[],
-        metavar="KEY=VALUE",
-        help="extra keyword arguments of can.Bus, e.g. --bus-kwargs fd=True receive_own_messages=0",
-    )
-
-
-def add_host_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--rt-priority N`` and ``--cpu N``."""
-    group = parser.add_argument_group("host")
-    group.add_argument(
-        "--rt-priority",
-        type=number(0, 99, integer=True),
-        default=0,
-        metavar="N",
-        help="run with SCHED_FIFO priority N, 1-99 (needs the privilege; default 0: off)",
-    )
-    group.add_argument(
-        "--cpu", type=number(0, 4095, integer=True), metavar="N", help="pin the process to CPU N"
-    )
-
-
-def bus_kwargs(items: Sequence[str]) -> dict[str, Any]:
-    """``KEY=VALUE`` strings as can.Bus keyword arguments (values cast as python-can does)."""
-    kwargs: dict[str, Any] = {}
-    for item in items:
-        key, eq, value = item.partition("=")
-        if not eq or not key.isidentifier():
-            raise ConfigError(f"--bus-kwargs {item!r}: expected KEY=VALUE")
-        kwargs[key] = can.util.cast_from_string(value)
-    return kwargs
-
-
-def apply_rig_bus(args: argparse.Namespace, rig: Any) -> None:
-    """Fill ``-i``, ``-c``, ``-b`` and ``--bus-kwargs`` left out on the command line from a
-    rig file's ``[bus]`` (``rig``: its interface, channel, bitrate and kwargs; empty and
-    0 are "not given").
-
-    The command line wins: another ``-i`` ignores the file's bus altogether (a rig
-    file run on a virtual bus), the same ``-i`` takes what else it leaves out, and
-    its ``--bus-kwargs`` come after the file's.
-    """
-    if not rig.interface or args.interface not in (None, rig.interface):
-        return
-    args.interface = rig.interface
-    if args.channel is None and rig.channel:
-        args.channel = rig.channel
-    if args.bitrate is None and rig.bitrate:
-        args.bitrate = rig.bitrate
-    args.bus_kwargs = [*rig.kwargs, *args.bus_kwargs]
 
 
 def open_bus(

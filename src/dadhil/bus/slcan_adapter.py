@@ -84,17 +84,16 @@ from typing import Final
 
 import can
 
-from dadhil.bus.shell import (
+from dadhil.bus.shell import install_stop_handlers, open_bus
+from dadhil.errors import BusError, DadhilError
+from dadhil.options import (
     EXIT_FAULT,
     EXIT_OK,
     EXIT_USAGE,
     OneLineParser,
     add_bus_arguments,
     bus_kwargs,
-    install_stop_handlers,
-    open_bus,
 )
-from dadhil.errors import BusError, DadhilError
 
 __all__ = [
     "BELL",
