@@ -65,13 +65,13 @@ from numpy.typing import NDArray
 from dadhil.app.cmdline import command_main
 from dadhil.app.logtool import log_info
 from dadhil.app.report import (
-    _figure,
-    _mark_load_steps,
-    _save_figure,
-    _shade_band,
+    figure,
     fmt_metric,
+    mark_load_steps,
     md_cell,
+    save_figure,
     save_json,
+    shade_band,
     write_text,
 )
 from dadhil.bus.busload import bus_load, frame_bits
@@ -431,26 +431,26 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
     def save(fig: Any, stem: str) -> None:
         fig.suptitle(_heading(rec), fontsize=11)
         path = out / f"{stem}.png"
-        _save_figure(fig, path)
+        save_figure(fig, path)
         written.append(path)
 
-    fig, (ax,) = _figure(1, 4.0)
+    fig, (ax,) = figure(1, 4.0)
     ax.plot(rec.t, rec.r, color="black", ls="--", lw=1.0, label="reference r")
     ax.plot(rec.t[v], rec.theta[v], color="#0072B2", lw=1.2, label="reading θ")
     ax.set_ylabel("angle [rad]")
-    _mark_load_steps([ax], sc, t_end)
+    mark_load_steps([ax], sc, t_end)
     _finish(ax, "load angle θ (encoder reading) and reference r")
     save(fig, "angle")
 
-    fig, (ax,) = _figure(1, 4.5)
+    fig, (ax,) = figure(1, 4.5)
     e_mrad = (rec.theta[v] - rec.r[v]) * 1e3
     band = float(metrics.get("band_rad") or 0.0) * 1e3
     if band > 0:
-        _shade_band(ax, band, f"2 % settling band ±{band:g} mrad")
+        shade_band(ax, band, f"2 % settling band ±{band:g} mrad")
     ax.plot(rec.t[v], e_mrad, color="#0072B2", lw=0.9)
     ax.axhline(0.0, color="black", lw=0.5, zorder=0)
     ax.set_ylabel("e = θ − r [mrad]")
-    _mark_load_steps([ax], sc, t_end)
+    mark_load_steps([ax], sc, t_end)
     _mark_events(ax, rec.events, float(rec.t[0]) - 1.0, t_end + 1.0)
     settle = metrics.get("settling_time_s")
     if settle is not None:
@@ -464,7 +464,7 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
     )
     save(fig, "error")
 
-    fig, (ax,) = _figure(1, 4.0)
+    fig, (ax,) = figure(1, 4.0)
     ctrl = sc.controller
     if ctrl.law == "regulator" and ctrl.observer != "none":
         est = load_torque_estimate(sc, rec.theta_hat, rec.disturbance)
@@ -475,11 +475,11 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
     true_load = np.asarray([sc.load_torque_nm(float(tk)) for tk in rec.t])
     ax.plot(rec.t, true_load, color="black", ls="--", lw=1.2, label="true load (scenario)")
     ax.set_ylabel("load torque, load side [N m]")
-    _mark_load_steps([ax], sc, t_end)
+    mark_load_steps([ax], sc, t_end)
     _finish(ax, title)
     save(fig, "disturbance")
 
-    fig, (ax,) = _figure(1, 4.0)
+    fig, (ax,) = figure(1, 4.0)
     ax.plot(rec.t, rec.tau1, color="#E69F00", lw=0.9, label="τ1 (drive 1)")
     ax.plot(rec.t, rec.tau2, color="#009E73", lw=0.9, alpha=0.9, label="τ2 (drive 2)")
     if ctrl.drive == "dual":
@@ -490,11 +490,11 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
             label = f"preload bias {ctrl.bias_nm:g} N m" if i == 0 else None
             ax.axhline(sign * ctrl.bias_nm, color="grey", ls=":", lw=1.2, label=label)
     ax.set_ylabel("torque command, motor side [N m]")
-    _mark_load_steps([ax], sc, t_end)
+    mark_load_steps([ax], sc, t_end)
     _finish(ax, f"drive torque commands ({ctrl.drive} drive)")
     save(fig, "torques")
 
-    fig, (ax,) = _figure(1, 4.0)
+    fig, (ax,) = figure(1, 4.0)
     lat = rec.latency_us[np.isfinite(rec.latency_us)]
     if lat.size:
         ax.hist(lat, bins=min(100, max(10, lat.size // 20)), color="#56B4E9")
@@ -508,7 +508,7 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
     _finish(ax, title, "latency [µs]")
     save(fig, "latency")
 
-    fig, (ax,) = _figure(1, 4.0)
+    fig, (ax,) = figure(1, 4.0)
     for trace in rec.bus:
         edges = np.append(trace.t, trace.t[-1] + BUS_WINDOW_S)  # the last window drawn whole
         load = np.append(trace.load, trace.load[-1]) * 100

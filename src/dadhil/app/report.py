@@ -172,7 +172,7 @@ def save_json(path: Path, payload: Any) -> None:
     write_text(path, text, "JSON")
 
 
-def _save_figure(fig: Figure, path: Path) -> None:
+def save_figure(fig: Figure, path: Path) -> None:
     """Save ``fig`` in the format its suffix names (checked by the plot functions first)."""
     fmt = path.suffix.lower().lstrip(".")
     _write_replacing(path, "plot", lambda tmp: fig.savefig(tmp, format=fmt, dpi=110))
@@ -181,7 +181,7 @@ def _save_figure(fig: Figure, path: Path) -> None:
 # ------------------------------------------------------------------ plots
 
 
-def _figure(rows: int, height: float) -> tuple[Figure, list[Axes]]:
+def figure(rows: int, height: float) -> tuple[Figure, list[Axes]]:
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(10, height), layout="constrained")
@@ -197,7 +197,7 @@ def _design_label(scenario: Scenario) -> str:
     return f"{c.drive} drive, regulator, {observer}"
 
 
-def _mark_load_steps(axes: Sequence[Axes], scenario: Scenario, t_end: float) -> None:
+def mark_load_steps(axes: Sequence[Axes], scenario: Scenario, t_end: float) -> None:
     """A vertical line and its torque at every load step inside the run, on every panel."""
     for ev in scenario.disturbances:
         if ev.time_s > t_end:
@@ -219,7 +219,7 @@ def _mark_load_steps(axes: Sequence[Axes], scenario: Scenario, t_end: float) -> 
             )
 
 
-def _shade_band(ax: Axes, band: float, label: str | None = None) -> None:
+def shade_band(ax: Axes, band: float, label: str | None = None) -> None:
     ax.axhspan(-band, band, color=_BAND_COLOUR, alpha=0.15, lw=0, zorder=0, label=label)
     for y in (-band, band):
         ax.axhline(y, color=_BAND_COLOUR, ls=":", lw=0.9, zorder=0)
@@ -256,7 +256,7 @@ def plot_run(result: SimResult, path: Path) -> None:
     t = result.t
     e_mrad = result.error * 1e3
     band = float(m.get("band_rad") or 0.0) * 1e3
-    fig, axes = _figure(5, 13.0)
+    fig, axes = figure(5, 13.0)
     for ax in axes[1:]:
         ax.sharex(axes[0])
 
@@ -269,7 +269,7 @@ def plot_run(result: SimResult, path: Path) -> None:
 
     ax = axes[1]
     if band > 0:
-        _shade_band(ax, band, f"2 % settling band, ±{band:g} mrad")
+        shade_band(ax, band, f"2 % settling band, ±{band:g} mrad")
     ax.plot(t, e_mrad, color=_COLOURS[3], lw=1.0)
     ax.axhline(0.0, color="black", lw=0.5, zorder=0)
     lo, hi = min(float(e_mrad.min()), -band), max(float(e_mrad.max()), band)
@@ -285,7 +285,7 @@ def plot_run(result: SimResult, path: Path) -> None:
     ax = axes[2]
     if band > 0:
         zoom = 1.5 * band
-        _shade_band(ax, band)
+        shade_band(ax, band)
         what = f"the ±{band:g} mrad settling band"
     else:  # no band (a constant reference that starts on target): zoom on the second half
         zoom = 1.2 * max(float(np.max(np.abs(e_mrad[t >= t[-1] / 2]))), 1e-3)
@@ -337,7 +337,7 @@ def plot_run(result: SimResult, path: Path) -> None:
     for ax in axes:
         ax.grid(True, lw=0.4, alpha=0.5)
     axes[0].set_xlim(float(t[0]), max(sc.duration_s, float(t[-1])))
-    _mark_load_steps(axes, sc, float(t[-1]))
+    mark_load_steps(axes, sc, float(t[-1]))
     fig.suptitle(
         f"dadhil sim, scenario {sc.name}: {_design_label(sc)}\n"
         f"RMSE {_metric_text('rmse_rad', m, 'rad')}, "
@@ -349,7 +349,7 @@ def plot_run(result: SimResult, path: Path) -> None:
         ),
         fontsize=11,
     )
-    _save_figure(fig, path)
+    save_figure(fig, path)
 
 
 def _envelope(abs_e: np.ndarray, window: int) -> np.ndarray:
@@ -396,7 +396,7 @@ def plot_compare(results: dict[str, tuple[Variant, SimResult]], path: Path) -> N
     # Worst steady state first: the smallest errors end on top, where nothing covers them.
     order = sorted(runs, key=lambda vr: -float(vr[1].metrics.get("rmse_steady_rad") or 0.0))
 
-    fig, (top, zoom) = _figure(2, 9.5)
+    fig, (top, zoom) = figure(2, 9.5)
     lows, highs = [], []
     for z, (v, r) in enumerate(order):
         window = round(ENVELOPE_WINDOW_S / r.scenario.period_s)
@@ -437,7 +437,7 @@ def plot_compare(results: dict[str, tuple[Variant, SimResult]], path: Path) -> N
     zoom.set_xlim(half_t - 0.01 * t_end, max(scenario.duration_s, t_end))
     zoom.axhline(0.0, color="black", lw=0.5, zorder=0)
     if 0 < band * 1e3 < lim:
-        _shade_band(zoom, band * 1e3)
+        shade_band(zoom, band * 1e3)
     off = [v.label for v, _ in runs if peaks[v.key] > lim]
     if band * 1e3 >= lim:
         note = f"the {band * 1e3:g} mrad band is beyond these axes"
@@ -454,8 +454,8 @@ def plot_compare(results: dict[str, tuple[Variant, SimResult]], path: Path) -> N
     for ax in (top, zoom):
         ax.grid(True, which="major", lw=0.4, alpha=0.5)
     top.set_xlim(float(runs[0][1].t[0]), max(scenario.duration_s, t_end))
-    _mark_load_steps([top], scenario, t_end)
-    _mark_load_steps([zoom], scenario, t_end)
+    mark_load_steps([top], scenario, t_end)
+    mark_load_steps([zoom], scenario, t_end)
     handles, labels = top.get_legend_handles_labels()
     by_label = dict(zip(labels, handles, strict=True))
     keep = [v.label for v, _ in runs] + ([band_label] if band > 0 else [])
@@ -467,7 +467,7 @@ def plot_compare(results: dict[str, tuple[Variant, SimResult]], path: Path) -> N
         fontsize=9,
         frameon=False,
     )
-    _save_figure(fig, path)
+    save_figure(fig, path)
 
 
 # ------------------------------------------------------------------ the ablation study

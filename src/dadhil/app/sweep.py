@@ -606,7 +606,7 @@ def plot_sweep(result: SweepResult, path: Path) -> None:
     """Histograms of the main metrics and rmse_steady_rad against each varied key."""
     from matplotlib.figure import Figure
 
-    from dadhil.app.report import _save_figure
+    from dadhil.app.report import save_figure
 
     plan = result.plan
     keys = plan.spec.keys
@@ -642,7 +642,7 @@ def plot_sweep(result: SweepResult, path: Path) -> None:
         ax.set_visible(False)
     axes[0].legend()
     fig.suptitle(f"dadhil sweep: {plan.scenario.name}, {len(plan.samples)} samples")
-    _save_figure(fig, path)
+    save_figure(fig, path)
 
 
 def write_outputs(result: SweepResult, out_dir: Path) -> dict[str, Path]:

@@ -86,7 +86,6 @@ import errno
 import functools
 import logging
 import os
-import re
 import secrets
 import select
 import socket
@@ -103,6 +102,15 @@ from can.bus import BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig
 
 from dadhil.bus.busload import frame_bits
+from dadhil.bus.unixchannel import (
+    CHANNEL_RE,
+    ENV_BASE_DIR,
+    UnixCanInitializationError,
+    default_base_dir,
+    make_dir,
+    unlink_if_owner,
+    validate_channel,
+)
 from dadhil.errors import BusError
 
 __all__ = [
@@ -119,8 +127,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Environment variable that overrides the base directory of all channels.
-ENV_BASE_DIR = "DADHIL_UNIXCAN_DIR"
 #: Default time ``recv`` polls before it sleeps (see ``busy_poll_us``).
 DEFAULT_BUSY_POLL_US = 100.0
 #: Values of the ``delivery`` option: what ``send`` does when a peer's queue is full.
@@ -128,7 +134,6 @@ DELIVERY_MODES = ("drop", "reliable")
 
 Delivery = Literal["drop", "reliable"]
 
-_CHANNEL_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}")
 _SOCK_SUFFIX = ".sock"
 _MAX_SUN_PATH = 107  # sizeof(sun_path) minus the terminating NUL
 _BUF_BYTES = 4 * 1024 * 1024  # capped by net.core.{w,r}mem_max
@@ -156,10 +161,6 @@ _CLASSIC_SIZE = _HEADER_SIZE + 16
 _FD_SIZE = _HEADER_SIZE + 72
 _ZEROS = bytes(64)
 _FD_PADDED = [can.util.dlc2len(can.util.len2dlc(length)) for length in range(65)]
-
-
-class UnixCanInitializationError(can.CanInitializationError, BusError):
-    """The bus cannot be opened (bad channel name, unsafe directory, ...)."""
 
 
 class UnixCanOperationError(can.CanOperationError, BusError):
@@ -203,97 +204,6 @@ class UnixCanStats:
     def bus_load(self) -> float:
         """``busy_s / elapsed_s`` (0.0 before any time has passed)."""
         return self.busy_s / self.elapsed_s if self.elapsed_s > 0 else 0.0
-
-
-def validate_channel(channel: object) -> str:
-    """Return ``channel`` as a channel name, or raise :class:`UnixCanInitializationError`.
-
-    A name is 1 to 64 characters of ``[A-Za-z0-9_.-]`` that does not start with
-    ``.`` or ``-``, so it can never leave the base directory.
-    """
-    if channel is None:
-        raise UnixCanInitializationError(
-            "unixcan needs a channel name, e.g. can.Bus(interface='unixcan', channel='bench0')"
-        )
-    name = str(channel)
-    if not _CHANNEL_RE.fullmatch(name):
-        raise UnixCanInitializationError(
-            f"invalid unixcan channel name {name!r}: use 1 to 64 characters of "
-            "[A-Za-z0-9_.-], not starting with '.' or '-'"
-        )
-    return name
-
-
-def default_base_dir() -> str:
-    """The base directory used when none is given: ``$DADHIL_UNIXCAN_DIR``, else
-    ``$XDG_RUNTIME_DIR/dadhil-unixcan``, else ``/tmp/dadhil-unixcan-<uid>``."""
-    env = os.environ.get(ENV_BASE_DIR)
-    if env:
-        return os.path.abspath(env)
-    runtime = os.environ.get("XDG_RUNTIME_DIR")
-    if runtime:
-        return os.path.join(runtime, "dadhil-unixcan")
-    return f"/tmp/dadhil-unixcan-{os.getuid()}"
-
-
-def _refuse(path: str, problem: str) -> UnixCanInitializationError:
-    return UnixCanInitializationError(f"unixcan: refusing directory {path}: {problem}")
-
-
-def _check_dir(path: str, *, private: bool) -> None:
-    """Raise unless ``path`` is a directory of ours, not a symbolic link, that
-    others cannot write (``private``: cannot access at all)."""
-    try:
-        st = os.lstat(path)
-    except OSError as exc:
-        raise _refuse(path, exc.strerror or str(exc)) from exc
-    if stat.S_ISLNK(st.st_mode):
-        try:
-            target = repr(os.readlink(path))  # repr: a planted name may hold a newline
-        except OSError:
-            target = "?"
-        raise _refuse(
-            path, f"it is a symbolic link (to {target}); unixcan never follows links there"
-        )
-    if not stat.S_ISDIR(st.st_mode):
-        raise _refuse(path, "not a directory")
-    uid = os.getuid()
-    if st.st_uid != uid:
-        raise _refuse(path, f"owned by uid {st.st_uid}, not by the current user (uid {uid})")
-    mode = stat.S_IMODE(st.st_mode)
-    if private and mode & 0o077:
-        raise _refuse(
-            path, f"mode {mode:04o} gives group/others access; it must be 0700 (chmod 700 {path})"
-        )
-    if mode & 0o022:
-        raise _refuse(
-            path, f"mode {mode:04o} is writable by group/others; use a directory only you can write"
-        )
-
-
-def _make_dir(path: str, *, private: bool, parents: bool) -> None:
-    """Create ``path`` (mode 0700) unless it exists, then :func:`_check_dir` it.
-
-    mkdir never follows a link at ``path`` itself (a link, even dangling, is
-    EEXIST), so a planted link is refused here with nothing created; with
-    ``parents`` missing parent directories are created too.
-    """
-    try:
-        if parents:
-            os.makedirs(path, mode=0o700, exist_ok=True)
-        else:
-            os.mkdir(path, mode=0o700)
-    except FileExistsError:
-        pass  # a link or not a directory: _check_dir says so
-    except OSError as exc:
-        raise _refuse(path, f"cannot create it: {exc.strerror or exc}") from exc
-    _check_dir(path, private=private)
-
-
-def _unlink_if_owner(path: str, pid: int) -> None:
-    if os.getpid() == pid:  # not in a forked child that inherited the bus
-        with contextlib.suppress(OSError):
-            os.unlink(path)
 
 
 class UnixCanBus(can.BusABC):
@@ -367,8 +277,8 @@ class UnixCanBus(can.BusABC):
         base = os.path.abspath(os.fspath(base_dir)) if base_dir is not None else default_base_dir()
         self.base_dir = base
         self.directory = os.path.join(base, name)
-        _make_dir(base, private=False, parents=True)  # checked before the channel is made in it
-        _make_dir(self.directory, private=True, parents=False)
+        make_dir(base, private=False, parents=True)  # checked before the channel is made in it
+        make_dir(self.directory, private=True, parents=False)
 
         self._id = secrets.randbits(32)
         self._name = f"{os.getpid()}-{self._id:08x}{_SOCK_SUFFIX}"
@@ -381,7 +291,7 @@ class UnixCanBus(can.BusABC):
         self._sock = self._open_socket()
         self._closed = False
         # A program that exits without shutdown() still removes its socket file.
-        self._at_exit = functools.partial(_unlink_if_owner, self.path, os.getpid())
+        self._at_exit = functools.partial(unlink_if_owner, self.path, os.getpid())
         atexit.register(self._at_exit)
         self.channel_info = f"unixcan channel {name} ({self.directory})"
 
@@ -868,7 +778,7 @@ class UnixCanBus(can.BusABC):
                 names = sorted(
                     e.name
                     for e in entries
-                    if _CHANNEL_RE.fullmatch(e.name) and e.is_dir(follow_symlinks=False)
+                    if CHANNEL_RE.fullmatch(e.name) and e.is_dir(follow_symlinks=False)
                 )
         except OSError:
             return []
