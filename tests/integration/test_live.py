@@ -463,7 +463,7 @@ def test_frame_cdr_is_the_mcap_payload_and_decodes_as_can_msgs_frame(
     tx = not msg.is_rx
     payload = mcaplog.frame_cdr_packer(channel, tx)(ns, msg)
     sec, nsec = divmod(ns, 10**9)
-    frame_id = mcaplog._frame_id(channel, tx)
+    frame_id = mcaplog.header_frame_id(channel, tx)
     record = mcaplog.frame_record_packer(7, frame_id)(ns, sec, nsec, msg)
     assert record.endswith(payload) and len(record) == 31 + len(payload)
     schema = Schema(id=1, name=FRAME_SCHEMA_NAME, encoding="ros2msg", data=FRAME_SCHEMA)
