@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import can
 
-from dadhil.bus.mcaplog.mcapfile import OP_MESSAGE, McapLogError
+from dadhil.bus.mcaplog.mcapfile import MESSAGE_HEAD, OP_MESSAGE, McapLogError
 
 NS_PER_S = 1_000_000_000
 STAMP_SEC_MAX = 2**31 - 1
@@ -92,7 +92,7 @@ def frame_record_packer(cid: int, frame_id: bytes) -> Callable[..., bytes]:
     with :meth:`~dadhil.bus.mcaplog.mcapfile.McapFile.append`.
     """
     n = len(frame_id) + 1
-    s = struct.Struct(f"<BQHIQQ{_frame_cdr_format(n)}")
+    s = struct.Struct(MESSAGE_HEAD.format + _frame_cdr_format(n))
     length = s.size - 9
     pack = s.pack
 
@@ -123,33 +123,20 @@ def frame_record_packer(cid: int, frame_id: bytes) -> Callable[..., bytes]:
 def frame_cdr_packer(channel: object, tx: bool) -> Callable[[int, can.Message], bytes]:
     """``pack(ns, msg)``: the ``can_msgs/msg/Frame`` CDR payload of a classic frame, alone.
 
-    The bytes :func:`frame_record_packer` puts after the MCAP record head, for a
-    frame on ``channel`` (``tx``: this host sent it), stamped ``ns``: for a live
-    sink (:mod:`dadhil.node.live`) that sends the payload without the record.
-    Like that packer it checks nothing: ``ns`` must be in 1970..2038 (ROS
-    ``int32`` seconds, else :class:`struct.error`) and ``msg`` a classic frame
-    (more than 8 data bytes are cut to 8 by ``8s``): the caller checks.
+    The bytes :func:`frame_record_packer` puts after the MCAP record head (it
+    packs them, and the head is dropped), for a frame on ``channel`` (``tx``:
+    this host sent it), stamped ``ns``: for a live sink (:mod:`dadhil.node.live`)
+    that sends the payload without the record. Like that packer it checks
+    nothing: ``ns`` must be in 1970..2038 (ROS ``int32`` seconds, else
+    :class:`struct.error`) and ``msg`` a classic frame (more than 8 data bytes
+    are cut to 8 by ``8s``): the caller checks.
     """
-    frame_id = header_frame_id(channel, tx)
-    n = len(frame_id) + 1
-    s = struct.Struct("<" + _frame_cdr_format(n))
-    pack = s.pack
+    pack = frame_record_packer(0, header_frame_id(channel, tx))
+    head = MESSAGE_HEAD.size
 
     def pack_cdr(ns: int, msg: can.Message) -> bytes:
         sec, nsec = divmod(ns, NS_PER_S)
-        return pack(
-            _CDR_LE,
-            sec,
-            nsec,
-            n,
-            frame_id,
-            msg.arbitration_id,
-            msg.is_remote_frame,
-            msg.is_extended_id,
-            msg.is_error_frame,
-            msg.dlc,
-            msg.data,
-        )
+        return pack(0, sec, nsec, msg)[head:]  # log time 0: only the stamp is range-checked
 
     return pack_cdr
 
@@ -165,7 +152,7 @@ def fd_record_packer(
     n = len(frame_id) + 1
     pad = -n % 4
     # id at a 4-aligned offset, 3 one-byte fields, 1 byte to align the sequence length
-    s = struct.Struct(f"<BQHIQQ4siII{n}s{pad}xI??BxI{size}s")
+    s = struct.Struct(f"{MESSAGE_HEAD.format}4siII{n}s{pad}xI??BxI{size}s")
     length = s.size - 9
     pack = s.pack
 
