@@ -24,7 +24,7 @@ from typing import Any
 import can
 
 from dadhil.app.verdict import Item, Verdict
-from dadhil.bus.busload import bus_load, frame_bits
+from dadhil.bus.busload import bus_load, message_bits
 from dadhil.config import Scenario
 from dadhil.errors import DadhilError
 from dadhil.protocol import odrive
@@ -111,14 +111,7 @@ class Tally:
                 self._axis_of[node] = k
 
     def add(self, msg: can.Message) -> None:
-        bits = frame_bits(
-            len(msg.data),
-            extended=msg.is_extended_id,
-            fd=msg.is_fd,
-            bitrate_switch=msg.bitrate_switch,
-            remote=msg.is_remote_frame,
-            error=msg.is_error_frame,
-        )
+        bits = message_bits(msg)
         self.busy += bits.duration(self.bitrate)
         if msg.is_error_frame or msg.is_extended_id or msg.is_remote_frame:
             return

@@ -74,7 +74,7 @@ from dadhil.app.report import (
     shade_band,
     write_text,
 )
-from dadhil.bus.busload import bus_load, frame_bits
+from dadhil.bus.busload import bus_load, message_bits
 from dadhil.bus.mcaplog import McapReader, open_log, scan
 from dadhil.bus.timing import percentile
 from dadhil.config import Scenario, load_scenario
@@ -345,14 +345,7 @@ def _bus_traces(name: str, offset_ns: int, bitrate: float) -> tuple[BusTrace, ..
     per_channel: dict[str, tuple[list[int], list[float]]] = {}
     with McapReader(name) as reader:
         for ns, msg in reader.frames():
-            bits = frame_bits(
-                len(msg.data),
-                extended=msg.is_extended_id,
-                fd=msg.is_fd,
-                bitrate_switch=msg.bitrate_switch,
-                remote=msg.is_remote_frame,
-                error=msg.is_error_frame,
-            )
+            bits = message_bits(msg)
             times, busy = per_channel.setdefault(str(msg.channel), ([], []))
             times.append(ns)
             busy.append(bits.duration(bitrate))

@@ -47,6 +47,10 @@ padding beyond the length given (pass the padded length, e.g. 12 for 10 bytes).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import can
 
 #: Intermission (inter-frame space) between two frames, in bits.
 IFS_BITS = 3
@@ -179,6 +183,18 @@ def frame_bits(
         nominal=classic_frame_bits(
             n, extended, remote=remote, worst_case_stuffing=worst_case_stuffing
         )
+    )
+
+
+def message_bits(msg: can.Message) -> FrameBits:
+    """:func:`frame_bits` of a python-can Message: its length, ID kind, FD, RTR, error flags."""
+    return frame_bits(
+        len(msg.data),
+        extended=msg.is_extended_id,
+        fd=msg.is_fd,
+        bitrate_switch=msg.bitrate_switch,
+        remote=msg.is_remote_frame,
+        error=msg.is_error_frame,
     )
 
 
