@@ -59,7 +59,6 @@ from dadhil.options import (
 )
 from dadhil.protocol.codec import Codec
 from firmware_sim.emulator import (
-    DEFAULT_ODRIVE_NODES,
     PROFILES,
     RELEASE_MODES,
     Emulator,
@@ -74,20 +73,22 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 log = logging.getLogger("firmware_sim")
 
 
-class _EmulatorParser(OneLineParser):
-    """The emulator's parser: ``--release`` left out is the profile's default release."""
-
-    def parse_known_args(self, *args: Any, **kwargs: Any) -> Any:
-        # parse_args ends here too; typeshed's overloads are the base class's.
-        parsed, rest = super().parse_known_args(*args, **kwargs)
-        if getattr(parsed, "release", "") is None:
-            parsed.release = default_release(parsed.profile)
-        return parsed, rest
+def resolve_drives(args: argparse.Namespace, scenario: Scenario) -> argparse.Namespace:
+    """``args`` with the drive options left out taken from the scenario: ``--profile`` its
+    ``[drive] profile``, ``--odrive-nodes`` its nodes, ``--release`` the profile's default."""
+    out = argparse.Namespace(**vars(args))
+    if out.profile is None:
+        out.profile = scenario.drive.profile
+    if out.odrive_nodes is None:
+        out.odrive_nodes = (scenario.drive.odrive_node1, scenario.drive.odrive_node2)
+    if out.release is None:
+        out.release = default_release(out.profile)
+    return out
 
 
 def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     """The argument parser of the emulator (``prog`` names it in messages and help)."""
-    parser = _EmulatorParser(
+    parser = OneLineParser(
         prog=prog or "python -m firmware_sim",
         description="Firmware emulator: the ENC, DRV1 and DRV2 nodes and the backlash plant "
         "on a CAN bus, speaking the dadhil DBC (or, with --profile odrive, two ODrive "
@@ -132,15 +133,15 @@ def build_parser(prog: str | None = None) -> argparse.ArgumentParser:
     run.add_argument(
         "--profile",
         choices=PROFILES,
-        default="dadhil",
-        help="what the two drives speak: the dadhil DBC (default) or ODrive CAN Simple 0.6",
+        help="what the two drives speak: the dadhil DBC or ODrive CAN Simple 0.6 "
+        "(default: the scenario's [drive] profile)",
     )
     run.add_argument(
         "--odrive-nodes",
         type=_node_pair,
-        default=DEFAULT_ODRIVE_NODES,
         metavar="N1,N2",
-        help="--profile odrive: CAN Simple node IDs of drive 1 and drive 2 (default 1,2)",
+        help="--profile odrive: CAN Simple node IDs of drive 1 and drive 2 "
+        "(default: the scenario's drive.odrive_node1, odrive_node2)",
     )
     run.add_argument(
         "--release",
@@ -235,6 +236,7 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
     try:
         codec = Codec.load(args.dbc)
         scenario = _scenario(args, codec)
+        args = resolve_drives(args, scenario)
         _check_options(args, scenario, codec)
         bus = open_bus(args.interface, args.channel, args.bitrate, **bus_kwargs(args.bus_kwargs))
     except DadhilError as exc:

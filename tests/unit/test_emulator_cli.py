@@ -6,8 +6,9 @@ import json
 
 import pytest
 
+from dadhil.config import load_scenario
 from dadhil.options import bus_kwargs
-from firmware_sim.__main__ import build_parser, main
+from firmware_sim.__main__ import build_parser, main, resolve_drives
 from firmware_sim.summary import EmulatorSummary
 
 
@@ -17,8 +18,19 @@ def test_parser_follows_python_can_bus_conventions():
     )
     assert (args.interface, args.channel, args.bitrate) == ("socketcan", "vcan0", 500000)
     assert args.timing == "lockstep"
-    assert args.scenario == "paper" and args.duration is None and args.release == "running"
+    assert args.scenario == "paper" and args.duration is None
     assert (args.rt_priority, args.cpu, args.json, args.bus_kwargs) == (0, None, None, [])
+    # The drive options left out are the scenario's (read at start).
+    assert (args.profile, args.odrive_nodes, args.release) == (None, None, None)
+    paper = load_scenario("paper")
+    drives = resolve_drives(args, paper)
+    assert (drives.profile, drives.odrive_nodes, drives.release) == ("dadhil", (1, 2), "running")
+    rig = paper.with_drive(profile="odrive", odrive_node1=4, odrive_node2=6)
+    drives = resolve_drives(args, rig)
+    assert (drives.profile, drives.odrive_nodes, drives.release) == ("odrive", (4, 6), "armed")
+    given = build_parser().parse_args(["--profile", "dadhil", "--release", "start"])
+    drives = resolve_drives(given, rig)
+    assert (drives.profile, drives.odrive_nodes, drives.release) == ("dadhil", (4, 6), "start")
 
 
 def test_bus_kwargs_take_several_values_as_python_can_does_and_cast_them():

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import importlib
 import os
 import sys
@@ -368,7 +369,10 @@ def cmd_hil(args: argparse.Namespace) -> int:
     scenario = _run_scenario(args)
     # The whole fault plan, checked as the emulator will check it, before any process starts.
     codec = Codec.load()
-    plan_faults(scenario, args.fault or (), codec.messages)
+    # The whole fault plan in the scenario the emulator reads (one way in, as TOML).
+    scenario = dataclasses.replace(
+        scenario, faults=plan_faults(scenario, args.fault or (), codec.messages)
+    )
     opts = HilOptions(
         scenario=scenario,
         duration_s=args.duration,
@@ -379,7 +383,6 @@ def cmd_hil(args: argparse.Namespace) -> int:
         monitor=_wants_monitor(args),
         rt_priority=args.rt_priority,
         cpu=args.cpu,
-        emulator_args=tuple(f"--fault={f}" for f in args.fault or ()),
         encoder_timeout_ms=args.encoder_timeout_ms,
         record=record,
         adapter=args.adapter,

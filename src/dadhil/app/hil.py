@@ -342,13 +342,10 @@ def run_hil(opts: HilOptions, codec: Codec | None = None) -> HilResult:
                         interface, channel, env, telemetry, opts.monitor_stderr, opts.bitrate
                     )
                 )
-            emulator_args = opts.emulator_args
-            if scenario.drive.profile == "odrive":
-                nodes = f"{scenario.drive.odrive_node1},{scenario.drive.odrive_node2}"
-                # The rig's brake waits for the controller's RUNNING heartbeat (our fixture,
-                # not the drives' protocol), as in a native run.
-                emulator_args += ("--profile", "odrive", "--odrive-nodes", nodes)
-                emulator_args += ("--release", "running")
+            # The emulator reads the scenario (its faults, its drive profile and nodes)
+            # from the file. The rig's brake waits for the controller's RUNNING
+            # heartbeat with either profile (our fixture, not the drives' protocol).
+            emulator_args = (*opts.emulator_args, "--release", "running")
             child = stack.enter_context(
                 emulator_process(
                     scenario_file, interface, channel, opts.bitrate, env, work, emulator_args
