@@ -45,7 +45,7 @@ from typing import Any
 import can
 
 from dadhil.bus.shell import apply_realtime, install_stop_handlers, open_bus
-from dadhil.config import Scenario, fault_help, load_scenario
+from dadhil.config import DriveConfig, Scenario, fault_help, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 from dadhil.options import (
     EXIT_FAULT,
@@ -73,14 +73,15 @@ LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 log = logging.getLogger("firmware_sim")
 
 
-def resolve_drives(args: argparse.Namespace, scenario: Scenario) -> argparse.Namespace:
-    """``args`` with the drive options left out taken from the scenario: ``--profile`` its
-    ``[drive] profile``, ``--odrive-nodes`` its nodes, ``--release`` the profile's default."""
+def resolve_drives(args: argparse.Namespace, drive: DriveConfig) -> argparse.Namespace:
+    """``args`` with the drive options left out taken from the scenario's ``[drive]``:
+    ``--profile`` its profile, ``--odrive-nodes`` its nodes, ``--release`` the profile's
+    default."""
     out = argparse.Namespace(**vars(args))
     if out.profile is None:
-        out.profile = scenario.drive.profile
+        out.profile = drive.profile
     if out.odrive_nodes is None:
-        out.odrive_nodes = (scenario.drive.odrive_node1, scenario.drive.odrive_node2)
+        out.odrive_nodes = (drive.odrive_node1, drive.odrive_node2)
     if out.release is None:
         out.release = default_release(out.profile)
     return out
@@ -236,7 +237,7 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
     try:
         codec = Codec.load(args.dbc)
         scenario = _scenario(args, codec)
-        args = resolve_drives(args, scenario)
+        args = resolve_drives(args, scenario.drive)
         _check_options(args, scenario, codec)
         bus = open_bus(args.interface, args.channel, args.bitrate, **bus_kwargs(args.bus_kwargs))
     except DadhilError as exc:

@@ -380,7 +380,7 @@ def test_disarm_estops_an_axis_that_stays_in_closed_loop(stuck: bool) -> None:
         can.Bus(interface="virtual", channel=channel) as ours,
         can.Bus(interface="virtual", channel=channel) as rig,
     ):
-        link = drive_link(ODRIVE, CODEC)
+        link = drive_link(ODRIVE.drive, CODEC)
         session = BusSession(ours, CODEC, ODRIVE, link)
         link.requests(DriveMode.TORQUE, DriveMode.TORQUE)  # both were armed by the jog
         state = AxisState.CLOSED_LOOP_CONTROL if stuck else AxisState.IDLE

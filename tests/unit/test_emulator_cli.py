@@ -23,13 +23,13 @@ def test_parser_follows_python_can_bus_conventions():
     # The drive options left out are the scenario's (read at start).
     assert (args.profile, args.odrive_nodes, args.release) == (None, None, None)
     paper = load_scenario("paper")
-    drives = resolve_drives(args, paper)
+    drives = resolve_drives(args, paper.drive)
     assert (drives.profile, drives.odrive_nodes, drives.release) == ("dadhil", (1, 2), "running")
     rig = paper.with_drive(profile="odrive", odrive_node1=4, odrive_node2=6)
-    drives = resolve_drives(args, rig)
+    drives = resolve_drives(args, rig.drive)
     assert (drives.profile, drives.odrive_nodes, drives.release) == ("odrive", (4, 6), "armed")
     given = build_parser().parse_args(["--profile", "dadhil", "--release", "start"])
-    drives = resolve_drives(given, rig)
+    drives = resolve_drives(given, rig.drive)
     assert (drives.profile, drives.odrive_nodes, drives.release) == ("dadhil", (4, 6), "start")
 
 

@@ -167,7 +167,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     profile = scenario.drive.profile
     extra: dict[str, Any] = {"scenario": scenario.name, "profile": profile, "bitrate": bitrate}
     if profile == "odrive":
-        extra["odrive_nodes"] = list(odrive_nodes(scenario))
+        extra["odrive_nodes"] = list(odrive_nodes(scenario.drive))
     # The cansend line of the advice names a SocketCAN interface: this one, or a placeholder.
     channel = str(args.channel) if args.interface == "socketcan" and args.channel else "can0"
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
@@ -176,7 +176,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         items = judge_passive(obs, codec, scenario, channel)
         extra["passive"] = dataclasses.asdict(obs) | {"encoder_counts": len(obs.encoder_counts)}
         if limits is not None:
-            session = BusSession(bus, codec, scenario, drive_link(scenario, codec))
+            session = BusSession(bus, codec, scenario, drive_link(scenario.drive, codec))
 
             def on_signal(signum: int, _frame: Any) -> None:
                 session.stop_reason = f"stopped by {signal.Signals(signum).name}"

@@ -26,7 +26,7 @@ import numpy as np
 
 from dadhil.app.check_passive import CheckError
 from dadhil.app.verdict import Item, Verdict
-from dadhil.config import Scenario
+from dadhil.config import DriveConfig, PlantConfig, Scenario
 from dadhil.node.drives import DriveLink, drive_profile
 from dadhil.protocol.codec import (
     Codec,
@@ -63,9 +63,8 @@ class JogLimits:
     envelope_rad: float
 
 
-def gravity_torque_nm(scenario: Scenario, angle_rad: float) -> float:
+def gravity_torque_nm(p: PlantConfig, angle_rad: float) -> float:
     """Motor-side torque gravity exerts at a load angle: m g l |sin| / N."""
-    p = scenario.plant
     return p.mass_kg * p.gravity_m_s2 * p.com_distance_m * abs(math.sin(angle_rad)) / p.gear_ratio
 
 
@@ -84,7 +83,7 @@ def check_jog_limits(
     if not 0 < envelope_rad <= 1.0:
         raise CheckError(f"--envelope-rad {envelope_rad:g}: expected 0 < RAD <= 1")
     edge = abs(scenario.plant.initial_angle_rad) + envelope_rad
-    need = GRAVITY_MARGIN * gravity_torque_nm(scenario, min(edge, math.pi / 2))
+    need = GRAVITY_MARGIN * gravity_torque_nm(scenario.plant, min(edge, math.pi / 2))
     if torque_nm < need:
         raise CheckError(
             f"--torque-limit {torque_nm:g}: gravity at the envelope's edge needs at least "
@@ -259,9 +258,9 @@ class _Reading:
     omega: float
 
 
-def drive_link(scenario: Scenario, codec: Codec) -> DriveLink:
-    """The scenario's drives as the jog speaks to them: node/drives' link of its profile."""
-    return DriveLink(drive_profile(scenario.drive, codec, codec.receiver(None)))
+def drive_link(drive: DriveConfig, codec: Codec) -> DriveLink:
+    """The ``[drive]``'s drives as the jog speaks to them: node/drives' link of its profile."""
+    return DriveLink(drive_profile(drive, codec, codec.receiver(None)))
 
 
 MIN_DISARM_S = 0.05  # a disarm sends its commands at least this long
@@ -285,7 +284,7 @@ class BusSession:
         self.bus = bus
         self.codec = codec
         self.scenario = scenario
-        self.link = drive_link(scenario, codec) if link is None else link
+        self.link = drive_link(scenario.drive, codec) if link is None else link
         self._reports = dict(zip(self.link.profile.report_ids, (0, 1), strict=True))
         self.malformed = 0
         self.rx = codec.receiver(None)

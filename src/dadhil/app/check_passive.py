@@ -25,7 +25,7 @@ import can
 
 from dadhil.app.verdict import Item, Verdict
 from dadhil.bus.busload import bus_load, message_bits
-from dadhil.config import Scenario
+from dadhil.config import DriveConfig, Scenario
 from dadhil.errors import DadhilError
 from dadhil.protocol import odrive
 from dadhil.protocol.codec import (
@@ -106,7 +106,7 @@ class Tally:
         self.axes: dict[int, AxisObservation] = {}
         self._axis_of: dict[int, int] = {}  # ODrive node ID -> drive
         if self.profile == "odrive":
-            for k, node in enumerate(odrive_nodes(scenario), start=1):
+            for k, node in enumerate(odrive_nodes(scenario.drive), start=1):
                 self.axes[k] = AxisObservation(node)
                 self._axis_of[node] = k
 
@@ -175,16 +175,16 @@ _ODRIVE_COMMANDS = (
 )
 
 
-def odrive_nodes(scenario: Scenario) -> tuple[int, int]:
+def odrive_nodes(drive: DriveConfig) -> tuple[int, int]:
     """CAN Simple node IDs of drive 1 and drive 2 (``[drive] odrive_node1/2``)."""
-    return scenario.drive.odrive_node1, scenario.drive.odrive_node2
+    return drive.odrive_node1, drive.odrive_node2
 
 
 def check_profile(scenario: Scenario, codec: Codec) -> None:
     """Refuse (:class:`CheckError`) ODrive node IDs whose 32 frame IDs hold a DBC message."""
     if scenario.drive.profile != "odrive":
         return
-    for k, node in enumerate(odrive_nodes(scenario), start=1):
+    for k, node in enumerate(odrive_nodes(scenario.drive), start=1):
         lo, hi = odrive.frame_id(node, 0), odrive.frame_id(node, 0x1F)
         clash = [n for n in codec.messages if lo <= codec.frame_id(n) <= hi]
         if clash:

@@ -431,7 +431,7 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
     ax.plot(rec.t, rec.r, color="black", ls="--", lw=1.0, label="reference r")
     ax.plot(rec.t[v], rec.theta[v], color="#0072B2", lw=1.2, label="reading θ")
     ax.set_ylabel("angle [rad]")
-    mark_load_steps([ax], sc, t_end)
+    mark_load_steps([ax], sc.disturbances, t_end)
     _finish(ax, "load angle θ (encoder reading) and reference r")
     save(fig, "angle")
 
@@ -443,7 +443,7 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
     ax.plot(rec.t[v], e_mrad, color="#0072B2", lw=0.9)
     ax.axhline(0.0, color="black", lw=0.5, zorder=0)
     ax.set_ylabel("e = θ − r [mrad]")
-    mark_load_steps([ax], sc, t_end)
+    mark_load_steps([ax], sc.disturbances, t_end)
     _mark_events(ax, rec.events, float(rec.t[0]) - 1.0, t_end + 1.0)
     settle = metrics.get("settling_time_s")
     if settle is not None:
@@ -468,7 +468,7 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
     true_load = np.asarray([sc.load_torque_nm(float(tk)) for tk in rec.t])
     ax.plot(rec.t, true_load, color="black", ls="--", lw=1.2, label="true load (scenario)")
     ax.set_ylabel("load torque, load side [N m]")
-    mark_load_steps([ax], sc, t_end)
+    mark_load_steps([ax], sc.disturbances, t_end)
     _finish(ax, title)
     save(fig, "disturbance")
 
@@ -483,7 +483,7 @@ def write_figures(rec: Recording, metrics: dict[str, Any], out: Path) -> list[Pa
             label = f"preload bias {ctrl.bias_nm:g} N m" if i == 0 else None
             ax.axhline(sign * ctrl.bias_nm, color="grey", ls=":", lw=1.2, label=label)
     ax.set_ylabel("torque command, motor side [N m]")
-    mark_load_steps([ax], sc, t_end)
+    mark_load_steps([ax], sc.disturbances, t_end)
     _finish(ax, f"drive torque commands ({ctrl.drive} drive)")
     save(fig, "torques")
 

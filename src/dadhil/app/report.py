@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from dadhil.app.sim import SimResult, simulate
-from dadhil.config import Scenario
+from dadhil.config import ControllerConfig, DisturbanceEvent, Scenario
 from dadhil.errors import DadhilError
 
 if TYPE_CHECKING:
@@ -189,17 +189,18 @@ def figure(rows: int, height: float) -> tuple[Figure, list[Axes]]:
     return fig, list(axes)
 
 
-def _design_label(scenario: Scenario) -> str:
-    c = scenario.controller
+def _design_label(c: ControllerConfig) -> str:
     if c.law == "pid":
         return f"{c.drive} drive, PID"
     observer = "no observer" if c.observer == "none" else f"{c.observer.capitalize()} observer"
     return f"{c.drive} drive, regulator, {observer}"
 
 
-def mark_load_steps(axes: Sequence[Axes], scenario: Scenario, t_end: float) -> None:
+def mark_load_steps(
+    axes: Sequence[Axes], disturbances: Sequence[DisturbanceEvent], t_end: float
+) -> None:
     """A vertical line and its torque at every load step inside the run, on every panel."""
-    for ev in scenario.disturbances:
+    for ev in disturbances:
         if ev.time_s > t_end:
             continue
         for ax in axes:
@@ -337,9 +338,9 @@ def plot_run(result: SimResult, path: Path) -> None:
     for ax in axes:
         ax.grid(True, lw=0.4, alpha=0.5)
     axes[0].set_xlim(float(t[0]), max(sc.duration_s, float(t[-1])))
-    mark_load_steps(axes, sc, float(t[-1]))
+    mark_load_steps(axes, sc.disturbances, float(t[-1]))
     fig.suptitle(
-        f"dadhil sim, scenario {sc.name}: {_design_label(sc)}\n"
+        f"dadhil sim, scenario {sc.name}: {_design_label(sc.controller)}\n"
         f"RMSE {_metric_text('rmse_rad', m, 'rad')}, "
         f"settling {_metric_text('settling_time_s', m, 's')}"
         + (
@@ -454,8 +455,8 @@ def plot_compare(results: dict[str, tuple[Variant, SimResult]], path: Path) -> N
     for ax in (top, zoom):
         ax.grid(True, which="major", lw=0.4, alpha=0.5)
     top.set_xlim(float(runs[0][1].t[0]), max(scenario.duration_s, t_end))
-    mark_load_steps([top], scenario, t_end)
-    mark_load_steps([zoom], scenario, t_end)
+    mark_load_steps([top], scenario.disturbances, t_end)
+    mark_load_steps([zoom], scenario.disturbances, t_end)
     handles, labels = top.get_legend_handles_labels()
     by_label = dict(zip(labels, handles, strict=True))
     keep = [v.label for v, _ in runs] + ([band_label] if band > 0 else [])

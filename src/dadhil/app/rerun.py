@@ -49,7 +49,7 @@ import can
 from mcap.records import Attachment, Metadata
 
 from dadhil.bus.mcaplog import McapLogError, McapReader, open_log, scan
-from dadhil.config import Scenario, load_scenario
+from dadhil.config import DriveConfig, Scenario, load_scenario
 from dadhil.errors import DadhilError
 from dadhil.node.recorder import SUPERVISOR_METADATA
 from dadhil.node.supervisor import Phase, Supervisor, SupervisorOptions
@@ -133,13 +133,13 @@ class RerunReport:
         return asdict(self)
 
 
-def _command_decoder(codec: Codec, scenario: Scenario) -> Callable[[int, bytes], tuple[float, int]]:
+def _command_decoder(codec: Codec, drive: DriveConfig) -> Callable[[int, bytes], tuple[float, int]]:
     """(torque N m, drive mode) of a command frame, in the scenario's drive profile.
 
     The ODrive's Set_Input_Torque has no mode: its axis state is the mode, so a
     command is counted as TORQUE (the profile sends it only to armed axes).
     """
-    if scenario.drive.profile == "odrive":
+    if drive.profile == "odrive":
 
         def odrive_command(_frame_id: int, data: bytes) -> tuple[float, int]:
             return odrive.parse_set_input_torque(data), int(DriveMode.TORQUE)
@@ -164,7 +164,7 @@ def rerun(path: str | os.PathLike[str], scenario: Scenario | None = None) -> Rer
         scenario = recorded_scenario(run, name)
     codec = Codec.load()
     sup = Supervisor(scenario, options, codec=codec)
-    decode = _command_decoder(codec, scenario)
+    decode = _command_decoder(codec, scenario.drive)
     cmd_ids = set(sup.cmd_ids)
     started = False
     pending: tuple[int, list[tuple[float, int]]] | None = None  # the cycle's k, its commands
