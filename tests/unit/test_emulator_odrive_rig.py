@@ -22,7 +22,7 @@ from dadhil.protocol import odrive as od
 from dadhil.protocol.codec import Codec, ControllerState
 from dadhil.protocol.encoder import TWO_PI
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode, OdriveCmd
-from firmware_sim.__main__ import build_parser, main
+from firmware_sim.__main__ import build_parser, main, resolve_drives
 from firmware_sim.emulator import Emulator, Outgoing, Rig, check_profile
 from firmware_sim.plant import PeriodStepper, S, initial_state, plant_params
 from firmware_sim.summary import EmulatorSummary, RigCounts
@@ -397,11 +397,15 @@ def test_summary_says_the_profile_and_reads_back():
 
 
 def test_cli_profile_options():
+    paper = load_scenario("paper").drive  # the dadhil profile, nodes 1 and 2
     args = build_parser().parse_args(["--profile", "odrive", "--odrive-nodes", "5,6"])
+    args = resolve_drives(args, paper)
     assert (args.profile, args.odrive_nodes, args.release) == ("odrive", (5, 6), "armed")
-    args = build_parser().parse_args(["--profile", "odrive", "--release", "start"])
+    args = resolve_drives(
+        build_parser().parse_args(["--profile", "odrive", "--release", "start"]), paper
+    )
     assert (args.odrive_nodes, args.release) == ((1, 2), "start")
-    assert build_parser().parse_args([]).release == "running"  # dadhil: unchanged
+    assert resolve_drives(build_parser().parse_args([]), paper).release == "running"  # dadhil
 
 
 def exit_status(argv: list[str]) -> int:
