@@ -80,3 +80,14 @@ def test_e2e_crc_covers_data_id_and_skips_crc_byte(
 def test_data_id_is_little_endian() -> None:
     assert crc.data_id_bytes(0x181) == b"\x81\x01"
     assert crc.e2e_crc(0x101, bytes(8), 7) != crc.e2e_crc(0x201, bytes(8), 7)
+
+
+@pytest.mark.parametrize("count", [0, 1, 3, 7])
+def test_derived_tables_are_the_byte_loop(count: int) -> None:
+    """The generated codec's shortcuts: a run of zero bytes, the last byte with the XOR."""
+    plain, final = crc.zero_run_table(count), crc.zero_run_table(count, final=True)
+    for register in range(256):
+        after = crc.crc8_update(register, bytes(count))
+        assert plain[register] == after
+        assert final[register] == after ^ crc.XOR_OUT
+        assert crc.TABLE_FINAL[register] == crc.crc8_update(0, [register]) ^ crc.XOR_OUT

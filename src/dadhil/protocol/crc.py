@@ -7,9 +7,10 @@ input nor output reflected (check value ``crc8_sae_j1850(b"123456789") ==
 two bytes, little-endian) followed by every payload byte except the CRC byte.
 
 This module is the readable reference: a 256-entry table built at import and a
-byte loop. The generated fast path in :mod:`dadhil.protocol.codec` uses the same table
-with the loop unrolled per message; tests pin both to each other and to the
-known check value. Pure functions, no state; ``data`` is any bytes-like object.
+byte loop. The generated fast path (:mod:`dadhil.protocol.codegen`) uses the same table
+with the loop unrolled per message, and the two derived tables below; tests pin both to
+each other and to the known check value. Pure functions, no state; ``data`` is any
+bytes-like object.
 """
 
 from __future__ import annotations
@@ -39,6 +40,23 @@ def _build_table(poly: int) -> tuple[int, ...]:
 
 TABLE: tuple[int, ...] = _build_table(POLY)
 """``TABLE[r ^ b]`` is the register after feeding byte ``b`` into register ``r``."""
+
+TABLE_FINAL: tuple[int, ...] = tuple(value ^ XOR_OUT for value in TABLE)
+"""``TABLE`` with the final XOR folded in: ``TABLE_FINAL[r ^ b]`` for the last byte."""
+
+
+def zero_run_table(count: int, *, final: bool = False) -> tuple[int, ...]:
+    """Return the register after ``count`` zero bytes, for each starting register.
+
+    With ``final`` the final XOR is folded in. The generated codec feeds a run of
+    constant zero bytes (unused payload) with one look-up of such a table.
+    """
+    out = []
+    for register in range(256):
+        for _ in range(count):
+            register = TABLE[register]
+        out.append(register ^ XOR_OUT if final else register)
+    return tuple(out)
 
 
 def crc8_update(register: int, data: Iterable[int]) -> int:
