@@ -3,8 +3,8 @@
 What it is for
     One :class:`DriveFirmware` per drive decides what the drive does with the
     frames the controller sends and with the passing of time: its state (the
-    DBC value table :class:`~dadhil.protocol.codec.DriveState`), its latched fault bits
-    (:class:`~dadhil.protocol.codec.DriveFault`) and the torque it hands to its power
+    DBC value table :class:`~dadhil.protocol.values.DriveState`), its latched fault bits
+    (:class:`~dadhil.protocol.values.DriveFault`) and the torque it hands to its power
     stage. The emulator (:mod:`firmware_sim.emulator`) steps it with plant time
     and applies :attr:`DriveFirmware.output` to the truth plant, where the
     torque clamp, the slew limit and the current-loop lag live.
@@ -68,7 +68,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from dadhil.config import ProtocolConfig
-from dadhil.protocol.codec import DriveFault, DriveMode, DriveState, fault_names
+from dadhil.protocol.values import DriveFault, DriveMode, DriveState, fault_names
 
 __all__ = ["TIME_TOLERANCE_S", "DriveFirmware", "DriveTiming", "Transition"]
 

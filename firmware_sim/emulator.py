@@ -198,17 +198,11 @@ from dadhil.bus.timing import summary_us
 from dadhil.config import FaultConfig, Scenario
 from dadhil.errors import ConfigError
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import (
-    Codec,
-    ControllerState,
-    DriveState,
-    EncoderStatus,
-    EstopReason,
-    FrameError,
-    Node,
-)
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import TWO_PI, quantize
+from dadhil.protocol.errors import FrameError
 from dadhil.protocol.odrive import AxisState, OdriveCmd
+from dadhil.protocol.values import ControllerState, DriveState, EncoderStatus, EstopReason, Node
 from firmware_sim.drive import DriveFirmware, DriveTiming, Transition
 from firmware_sim.faults import EMULATOR_RECEIVES, EMULATOR_SENDS, FaultPlan
 from firmware_sim.odrive import OdriveAxis, OdriveTiming, OdriveTransition

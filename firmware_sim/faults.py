@@ -49,7 +49,7 @@ import numpy as np
 
 from dadhil.config import FAULT_KINDS, FaultConfig, Scenario
 from dadhil.errors import ConfigError
-from dadhil.protocol.codec import DriveFault
+from dadhil.protocol.values import DriveFault
 
 __all__ = [
     "EMULATOR_RECEIVES",

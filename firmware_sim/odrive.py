@@ -75,7 +75,7 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import FrameError, UnknownIdError
+from dadhil.protocol.errors import FrameError, UnknownIdError
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode, OdriveCmd
 
 __all__ = [
@@ -148,7 +148,7 @@ class OdriveTransition:
 class OdriveStats:
     """What the axis received, counted (never raised).
 
-    ``rejected`` maps a :class:`~dadhil.protocol.codec.FrameError` class name
+    ``rejected`` maps a :class:`~dadhil.protocol.errors.FrameError` class name
     (``DlcError``, ``SignalValueError``) to its count; ``ignored`` counts valid
     frames that had no effect in the current state (torque while ``IDLE``).
     """

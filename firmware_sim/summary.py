@@ -29,8 +29,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-from dadhil.protocol.codec import DriveState, fault_names
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode
+from dadhil.protocol.values import DriveState, fault_names
 
 __all__ = [
     "AXIS_TRIP_CAUSES",

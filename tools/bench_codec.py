@@ -29,8 +29,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from dadhil.errors import ProtocolError
 from dadhil.protocol import crc
-from dadhil.protocol.codec import Codec, DriveMode, ProtocolError
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.values import DriveMode
 
 BUDGET_US = 3.0
 """Target for one dadhil cycle (issue requirement)."""
@@ -89,7 +91,7 @@ def _build_loops(codec: Codec) -> dict[str, Callable[[int], None]]:
     rx_typed = codec.receiver("CTRL")
     decode_typed = rx_typed.decode
     enc1, enc2 = codec.encoder("DRV1_CMD"), codec.encoder("DRV2_CMD")
-    from dadhil.protocol.codec import DriveCommand
+    from dadhil.protocol.values import DriveCommand
 
     torque_mode = DriveMode.TORQUE
 

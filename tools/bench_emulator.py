@@ -45,7 +45,8 @@ import can
 import numpy as np
 
 from dadhil.config import load_scenario
-from dadhil.protocol.codec import Codec, DriveMode
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.values import DriveMode
 from firmware_sim.summary import EmulatorSummary
 
 CHANNEL = "bench"

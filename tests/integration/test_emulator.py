@@ -25,7 +25,9 @@ import can
 import pytest
 from emulator_process import Emulator, assert_clean_exit, start_emulator
 
-from dadhil.protocol.codec import Codec, CrcError, DriveFault, DriveMode, DriveState
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.errors import CrcError
+from dadhil.protocol.values import DriveFault, DriveMode, DriveState
 
 pytestmark = pytest.mark.integration
 

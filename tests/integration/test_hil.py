@@ -19,8 +19,9 @@ import pytest
 from dadhil.app.hil import HilOptions, run_hil
 from dadhil.app.sim import simulate
 from dadhil.config import load_scenario
-from dadhil.protocol.codec import Codec, DriveFault, DriveState
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import quantize
+from dadhil.protocol.values import DriveFault, DriveState
 
 pytestmark = pytest.mark.integration
 

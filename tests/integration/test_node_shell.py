@@ -19,7 +19,8 @@ import pytest
 from dadhil.config import load_scenario
 from dadhil.node.loop import ControlLoop, LoopOptions
 from dadhil.node.supervisor import Supervisor
-from dadhil.protocol.codec import Codec, DriveMode
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.values import DriveMode
 
 pytestmark = pytest.mark.integration
 

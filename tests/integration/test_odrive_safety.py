@@ -30,8 +30,9 @@ import pytest
 
 from dadhil.bus.shell import EXIT_FAULT
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import Codec, ControllerState
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
+from dadhil.protocol.values import ControllerState
 
 pytestmark = pytest.mark.integration
 

@@ -42,8 +42,9 @@ from dadhil.app.check import (
 )
 from dadhil.config import load_scenario
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import Codec, DriveMode, DriveState
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
+from dadhil.protocol.values import DriveMode, DriveState
 from firmware_sim.odrive import OdriveAxis, OdriveTiming
 
 PAPER = load_scenario("paper")

@@ -17,12 +17,20 @@ from hypothesis import strategies as st
 
 from dadhil.errors import ProtocolError
 from dadhil.protocol import crc
-from dadhil.protocol.codec import (
-    Codec,
-    ControllerState,
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.dbc import MessageSpec, SignalSpec
+from dadhil.protocol.errors import (
     CounterJumpError,
     CrcError,
     DlcError,
+    FrameError,
+    SignalRangeError,
+    SignalValueError,
+    StaleCounterError,
+    UnknownIdError,
+)
+from dadhil.protocol.values import (
+    ControllerState,
     DriveCommand,
     DriveFault,
     DriveMode,
@@ -32,15 +40,8 @@ from dadhil.protocol.codec import (
     EncoderStatus,
     Estop,
     EstopReason,
-    FrameError,
     Heartbeat,
-    MessageSpec,
     Node,
-    SignalRangeError,
-    SignalSpec,
-    SignalValueError,
-    StaleCounterError,
-    UnknownIdError,
 )
 
 ROOT = Path(__file__).resolve().parents[2]

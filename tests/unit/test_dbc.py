@@ -15,7 +15,9 @@ import cantools
 import pytest
 
 from dadhil.errors import ConfigError, ProtocolError
-from dadhil.protocol.codec import Codec, DbcContractError, default_dbc_path
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.dbc import default_dbc_path
+from dadhil.protocol.errors import DbcContractError
 
 ROOT = Path(__file__).resolve().parents[2]
 DBC = ROOT / "dbc" / "dadhil.dbc"

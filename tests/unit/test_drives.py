@@ -7,7 +7,9 @@ import pytest
 from dadhil.config import load_scenario
 from dadhil.node.drives import Frame, NativeDrives, OdriveDrives, drive_profile
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import Codec, CrcError, DriveFault, DriveMode, DriveState, FrameError
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.errors import CrcError, FrameError
+from dadhil.protocol.values import DriveFault, DriveMode, DriveState
 
 CODEC = Codec.load()
 

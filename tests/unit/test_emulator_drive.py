@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from dadhil.protocol.codec import DriveFault, DriveMode, DriveState
+from dadhil.protocol.values import DriveFault, DriveMode, DriveState
 from firmware_sim.drive import DriveFirmware, DriveTiming
 
 TORQUE = DriveMode.TORQUE

@@ -7,7 +7,8 @@ import pytest
 
 from dadhil.config import FaultConfig
 from dadhil.errors import ConfigError
-from dadhil.protocol.codec import Codec, DriveFault
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.values import DriveFault
 from firmware_sim.faults import FaultPlan, parse_fault_option, validate_faults
 
 MESSAGES = tuple(Codec.load().messages)

@@ -19,9 +19,10 @@ import pytest
 from dadhil.config import FaultConfig, Scenario, load_scenario
 from dadhil.errors import ConfigError
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import Codec, ControllerState
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import TWO_PI
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode, OdriveCmd
+from dadhil.protocol.values import ControllerState
 from firmware_sim.__main__ import build_parser, main
 from firmware_sim.emulator import Emulator, Outgoing, Rig, check_profile
 from firmware_sim.plant import PeriodStepper, S, initial_state, plant_params

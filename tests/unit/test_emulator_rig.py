@@ -9,15 +9,10 @@ import numpy as np
 import pytest
 
 from dadhil.config import FaultConfig, Scenario, load_scenario
-from dadhil.protocol.codec import (
-    Codec,
-    CrcError,
-    DriveFault,
-    DriveMode,
-    DriveState,
-    EncoderStatus,
-)
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import quantize
+from dadhil.protocol.errors import CrcError
+from dadhil.protocol.values import DriveFault, DriveMode, DriveState, EncoderStatus
 from firmware_sim.emulator import Outgoing, Rig, load_torque
 from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
 from firmware_sim.summary import Rejections, RigCounts, WatchdogTrips

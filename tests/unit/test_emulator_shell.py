@@ -13,7 +13,8 @@ import can
 import pytest
 
 from dadhil.config import load_scenario
-from dadhil.protocol.codec import Codec, DriveMode, DriveState
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.values import DriveMode, DriveState
 from firmware_sim.__main__ import main
 from firmware_sim.emulator import Emulator
 from firmware_sim.summary import EmulatorSummary

@@ -38,7 +38,8 @@ from dadhil.bus import mcaplog
 from dadhil.bus.mcaplog import McapLogError, McapReader, McapWriter
 from dadhil.bus.shell import EXIT_USAGE, OneLineParser
 from dadhil.errors import ConfigError, DadhilError
-from dadhil.protocol.codec import Codec, default_dbc_path
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.dbc import default_dbc_path
 
 T0 = 1_765_000_000.123456  # an epoch time of today's magnitude
 

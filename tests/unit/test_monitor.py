@@ -7,7 +7,8 @@ import io
 from rich.console import Console
 
 from dadhil.app.monitor import BusView, render
-from dadhil.protocol.codec import Codec, ControllerState, DriveFault, DriveMode, DriveState
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.values import ControllerState, DriveFault, DriveMode, DriveState
 
 CODEC = Codec.load()
 

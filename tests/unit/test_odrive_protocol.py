@@ -24,7 +24,7 @@ from hypothesis import strategies as st
 
 from dadhil.errors import ProtocolError
 from dadhil.protocol import odrive as od
-from dadhil.protocol.codec import (
+from dadhil.protocol.errors import (
     DlcError,
     FrameError,
     SignalRangeError,

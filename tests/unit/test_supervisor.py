@@ -22,8 +22,9 @@ from dadhil.node.supervisor import (
     SupervisorOptions,
 )
 from dadhil.protocol import crc
-from dadhil.protocol.codec import (
-    Codec,
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.encoder import quantize
+from dadhil.protocol.values import (
     ControllerState,
     DriveFault,
     DriveMode,
@@ -31,7 +32,6 @@ from dadhil.protocol.codec import (
     EstopReason,
     Node,
 )
-from dadhil.protocol.encoder import quantize
 
 CODEC = Codec.load()
 # A rig that holds still where it starts, and a reference that asks for just that:

@@ -32,7 +32,9 @@ from typing import Any
 
 import pytest
 
-from dadhil.protocol.codec import Codec, CrcError, DriveMode, EncoderPosition, EncoderStatus
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.errors import CrcError
+from dadhil.protocol.values import DriveMode, EncoderPosition, EncoderStatus
 from firmware_sim.summary import EmulatorSummary, Rejections
 
 pytestmark = pytest.mark.vm

@@ -16,7 +16,8 @@ import time
 
 import can
 
-from dadhil.protocol.codec import Codec, DriveCommand, DriveMode, EncoderPosition, EncoderStatus
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.values import DriveCommand, DriveMode, EncoderPosition, EncoderStatus
 
 
 def main() -> int:

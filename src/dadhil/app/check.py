@@ -153,18 +153,18 @@ from dadhil.bus.shell import (
 from dadhil.config import Scenario, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 from dadhil.protocol import odrive
-from dadhil.protocol.codec import (
-    Codec,
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.encoder import TWO_PI, counts_to_rad
+from dadhil.protocol.errors import FrameError
+from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
+from dadhil.protocol.values import (
     ControllerState,
     DriveMode,
     DriveState,
     EstopReason,
-    FrameError,
     Node,
     fault_names,
 )
-from dadhil.protocol.encoder import TWO_PI, counts_to_rad
-from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
 
 log = logging.getLogger("dadhil.check")
 
@@ -968,7 +968,7 @@ class DriveLink:
     """The two drives in one profile's frames, as the jog sees them (docs/design.md §4.7).
 
     The jog speaks torques (``None``: disabled) and reads one
-    :class:`~dadhil.protocol.codec.DriveState` per drive; a link turns the one
+    :class:`~dadhil.protocol.values.DriveState` per drive; a link turns the one
     into frames and the drives' reports into the other, as
     ``dadhil.node.supervisor`` does for each profile. Pure: frames out are
     returned, frames in are handed over; :class:`BusSession` moves them.

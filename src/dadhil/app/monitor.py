@@ -28,8 +28,10 @@ import can
 
 from dadhil.bus.shell import install_stop_handlers, open_bus
 from dadhil.bus.timing import percentile
-from dadhil.protocol.codec import Codec, ControllerState, DriveState, FrameError, fault_names
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import counts_to_rad
+from dadhil.protocol.errors import FrameError
+from dadhil.protocol.values import ControllerState, DriveState, fault_names
 
 REFRESH_S = 0.25
 

@@ -96,7 +96,8 @@ from dadhil.bus.shell import (
 )
 from dadhil.bus.timing import summary_us
 from dadhil.errors import BusError, DadhilError
-from dadhil.protocol.codec import SOURCE_SIGNAL, Codec, MessageSpec
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.dbc import SOURCE_SIGNAL, MessageSpec
 
 __all__ = [
     "SPEED_MAX",

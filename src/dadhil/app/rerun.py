@@ -43,7 +43,8 @@ from dadhil.errors import DadhilError
 from dadhil.node.recorder import SUPERVISOR_METADATA
 from dadhil.node.supervisor import Phase, Supervisor, SupervisorOptions
 from dadhil.protocol import odrive
-from dadhil.protocol.codec import Codec, DriveMode
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.values import DriveMode
 
 SCENARIO_ATTACHMENT = "scenario.toml"
 

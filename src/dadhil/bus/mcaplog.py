@@ -126,17 +126,15 @@ from mcap.stream_reader import breakup_chunk
 
 from dadhil.errors import DadhilError
 from dadhil.files import read_text
-from dadhil.protocol.codec import (
-    Codec,
+from dadhil.protocol.codec import Codec, Receiver
+from dadhil.protocol.dbc import MessageSpec, default_dbc_path
+from dadhil.protocol.errors import (
     CounterJumpError,
     CrcError,
     DlcError,
     FrameError,
-    MessageSpec,
-    Receiver,
     SignalValueError,
     StaleCounterError,
-    default_dbc_path,
 )
 
 __all__ = [

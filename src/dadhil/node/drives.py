@@ -26,7 +26,8 @@ from typing import NamedTuple
 
 from dadhil.config import Scenario
 from dadhil.protocol import odrive
-from dadhil.protocol.codec import Codec, DriveMode, DriveState, Receiver, fault_names
+from dadhil.protocol.codec import Codec, Receiver
+from dadhil.protocol.values import DriveMode, DriveState, fault_names
 
 Pack = Callable[[float, int], bytes]
 """A command packer: (torque N m, DriveMode as an int) -> payload."""

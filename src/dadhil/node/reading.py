@@ -13,7 +13,7 @@ slots) and its counts (frames lost, sequence gaps, skipped periods).
 It knows no phase and decides nothing: SAFE, the E2E burst rule and the
 commands are the supervisor's. Pure: times come in as arguments, no clock, no
 bus. Nothing here raises for a frame from the bus: a bad frame is a :class:`Read`
-carrying its :class:`~dadhil.protocol.codec.FrameError`.
+carrying its :class:`~dadhil.protocol.errors.FrameError`.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from typing import NamedTuple
 
 from dadhil.config import DriveConfig, Scenario
 from dadhil.protocol import odrive
-from dadhil.protocol.codec import Codec, CounterJumpError, FrameError, Receiver, SignalValueError
+from dadhil.protocol.codec import Codec, Receiver
+from dadhil.protocol.errors import CounterJumpError, FrameError, SignalValueError
 
 NO_READING = -(2**63)
 """``CycleRecord.counts`` (and a witness) of a cycle without a valid encoder reading."""

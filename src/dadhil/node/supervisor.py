@@ -63,15 +63,9 @@ from dadhil.control.controller import Controller, build_controller
 from dadhil.node.drives import Frame, drive_profile
 from dadhil.node.limits import LimitRule, SensorCheck
 from dadhil.node.reading import CYCLE, HOLD, NO_READING, Read, Reading, source_ids
-from dadhil.protocol.codec import (
-    Codec,
-    ControllerState,
-    DriveMode,
-    DriveState,
-    EstopReason,
-    FrameError,
-    Node,
-)
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.errors import FrameError
+from dadhil.protocol.values import ControllerState, DriveMode, DriveState, EstopReason, Node
 
 log = logging.getLogger("dadhil.node")
 

@@ -33,11 +33,11 @@ Messages (little-endian, float = IEEE 754 float32, unused bytes sent as zero)
 Errors
     Packing a value that cannot be sent (a NaN or infinite float, a float beyond
     float32, an integer outside its field) raises
-    :class:`~dadhil.protocol.codec.SignalRangeError`. Parsing raises a
-    :class:`~dadhil.protocol.codec.FrameError`, so that a receiving node counts
-    garbage instead of crashing: :class:`~dadhil.protocol.codec.DlcError` for a
+    :class:`~dadhil.protocol.errors.SignalRangeError`. Parsing raises a
+    :class:`~dadhil.protocol.errors.FrameError`, so that a receiving node counts
+    garbage instead of crashing: :class:`~dadhil.protocol.errors.DlcError` for a
     payload whose length is not the vendor DLC,
-    :class:`~dadhil.protocol.codec.SignalValueError` for a non-finite float or a
+    :class:`~dadhil.protocol.errors.SignalValueError` for a non-finite float or a
     value outside its value table. Each parser takes the frame's arbitration ID
     only to name it in the error (default: node 0's ID of that message).
 
@@ -58,13 +58,8 @@ import struct
 from typing import NamedTuple, TypeVar
 
 from dadhil.errors import ProtocolError
-from dadhil.protocol.codec import (
-    DlcError,
-    DriveState,
-    SignalRangeError,
-    SignalValueError,
-    UnknownIdError,
-)
+from dadhil.protocol.errors import DlcError, SignalRangeError, SignalValueError, UnknownIdError
+from dadhil.protocol.values import DriveState
 
 __all__ = [
     "CMD_BITS",
