@@ -143,9 +143,7 @@ from dadhil.bus.shell import open_bus
 from dadhil.config import load_scenario
 from dadhil.errors import ConfigError
 from dadhil.options import EXIT_FAULT, EXIT_OK, add_bus_arguments, bus_kwargs, number
-from dadhil.protocol.codec import (
-    Codec,
-)
+from dadhil.protocol.codec import Codec
 
 log = logging.getLogger("dadhil.check")
 

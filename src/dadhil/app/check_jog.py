@@ -28,17 +28,11 @@ from dadhil.app.check_passive import CheckError
 from dadhil.app.verdict import Item, Verdict
 from dadhil.config import DriveConfig, PlantConfig, Scenario
 from dadhil.node.drives import DriveLink, drive_profile
-from dadhil.protocol.codec import (
-    Codec,
-    ControllerState,
-    DriveMode,
-    DriveState,
-    EstopReason,
-    FrameError,
-    Node,
-)
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import TWO_PI, counts_to_rad
+from dadhil.protocol.errors import FrameError
 from dadhil.protocol.frame import Frame
+from dadhil.protocol.values import ControllerState, DriveMode, DriveState, EstopReason, Node
 
 log = logging.getLogger("dadhil.check")
 

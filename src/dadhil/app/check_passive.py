@@ -28,15 +28,11 @@ from dadhil.bus.busload import bus_load, message_bits
 from dadhil.config import DriveConfig, Scenario
 from dadhil.errors import DadhilError
 from dadhil.protocol import odrive
-from dadhil.protocol.codec import (
-    Codec,
-    ControllerState,
-    DriveState,
-    FrameError,
-    fault_names,
-)
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import TWO_PI, counts_to_rad
+from dadhil.protocol.errors import FrameError
 from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
+from dadhil.protocol.values import ControllerState, DriveState, fault_names
 
 log = logging.getLogger("dadhil.check")
 

@@ -90,7 +90,8 @@ from dadhil.bus.shell import install_stop_handlers, lower_timer_slack, open_bus
 from dadhil.bus.timing import summary_us
 from dadhil.errors import BusError, DadhilError
 from dadhil.options import EXIT_OK, add_bus_arguments, bus_kwargs, number
-from dadhil.protocol.codec import SOURCE_SIGNAL, Codec, MessageSpec
+from dadhil.protocol.codec import Codec
+from dadhil.protocol.dbc import SOURCE_SIGNAL, MessageSpec
 
 __all__ = [
     "SPEED_MAX",

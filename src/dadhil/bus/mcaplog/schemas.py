@@ -20,12 +20,12 @@ from collections.abc import Mapping
 from typing import Any
 
 from dadhil.bus.mcaplog.cdr import CanChannel
-from dadhil.protocol.codec import (
+from dadhil.protocol.dbc import MessageSpec
+from dadhil.protocol.errors import (
     CounterJumpError,
     CrcError,
     DlcError,
     FrameError,
-    MessageSpec,
     SignalValueError,
     StaleCounterError,
 )

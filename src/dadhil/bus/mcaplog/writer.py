@@ -66,7 +66,9 @@ from dadhil.bus.mcaplog.schemas import (
     topic_segment,
 )
 from dadhil.files import read_text
-from dadhil.protocol.codec import Codec, FrameError, MessageSpec, Receiver, default_dbc_path
+from dadhil.protocol.codec import Codec, Receiver
+from dadhil.protocol.dbc import MessageSpec, default_dbc_path
+from dadhil.protocol.errors import FrameError
 
 DEFAULT_FLUSH_INTERVAL_S = 0.05
 """A chunk is finished at most this long after it started (half the 100 ms loss budget)."""
