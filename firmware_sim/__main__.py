@@ -15,7 +15,7 @@ takes the fields of a ``[[fault]]`` table and adds to the scenario's faults.
 (nodes ``--odrive-nodes``, default 1,2; the encoder stays the DBC's ENC_POS),
 released by default when both axes are in closed loop (``--release armed``;
 ``running`` waits for the controller's CTRL_HEARTBEAT as with the native drives,
-what ``dadhil hil --profile odrive`` uses): see :mod:`firmware_sim.emulator`.
+what ``dadhil hil --profile odrive`` uses): see :class:`firmware_sim.rig.Rig`.
 The emulator runs until SIGINT or SIGTERM, or for ``--duration`` seconds of
 plant time; then it prints a summary on stdout (and writes it as JSON with
 ``--json PATH``: :meth:`~firmware_sim.summary.EmulatorSummary.to_dict`),
@@ -60,15 +60,15 @@ from dadhil.bus.shell import (
 from dadhil.config import Scenario, fault_help, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 from dadhil.protocol.codec import Codec
-from firmware_sim.emulator import (
+from firmware_sim.emulator import Emulator
+from firmware_sim.faults import plan_faults
+from firmware_sim.profiles import (
     DEFAULT_ODRIVE_NODES,
     PROFILES,
     RELEASE_MODES,
-    Emulator,
     check_profile,
     default_release,
 )
-from firmware_sim.faults import plan_faults
 from firmware_sim.summary import format_summary
 
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")

@@ -5,7 +5,7 @@ What it is for
     frames the controller sends and with the passing of time: its state (the
     DBC value table :class:`~dadhil.protocol.codec.DriveState`), its latched fault bits
     (:class:`~dadhil.protocol.codec.DriveFault`) and the torque it hands to its power
-    stage. The emulator (:mod:`firmware_sim.emulator`) steps it with plant time
+    stage. The emulator's core (:class:`firmware_sim.rig.Rig`) steps it with plant time
     and applies :attr:`DriveFirmware.output` to the truth plant, where the
     torque clamp, the slew limit and the current-loop lag live.
 

@@ -5,7 +5,7 @@ returns and what a parent process (``dadhil hil``) reads back from the child's
 ``--json`` file: :meth:`EmulatorSummary.to_dict` gives the JSON object, key for
 key, and :meth:`EmulatorSummary.from_dict` rebuilds the summary from it, exactly
 (``from_dict(s.to_dict()) == s``). :class:`RigCounts` is the part the rig's core
-counts in plant time (:meth:`firmware_sim.emulator.Rig.summary`); in the JSON
+counts in plant time (:meth:`firmware_sim.rig.Rig.summary`); in the JSON
 its keys sit at the top level, between ``plant_step_s`` and ``send_errors``.
 
 Pure data: no clock, no bus, no files. ``from_dict`` checks the type of every
@@ -385,7 +385,7 @@ class RealtimeReport:
 
 @dataclass(frozen=True)
 class RigCounts:
-    """What the rig's core counted in plant time (:meth:`firmware_sim.emulator.Rig.summary`).
+    """What the rig's core counted in plant time (:meth:`firmware_sim.rig.Rig.summary`).
 
     Frames ``sent`` and ``received`` (valid ones) by message name; rejected
     frames by message (``rejected``) and over all (``rejected_by_reason``);

@@ -23,8 +23,10 @@ from dadhil.protocol.codec import Codec, ControllerState
 from dadhil.protocol.encoder import TWO_PI
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode, OdriveCmd
 from firmware_sim.__main__ import build_parser, main
-from firmware_sim.emulator import Emulator, Outgoing, Rig, check_profile
+from firmware_sim.emulator import Emulator
 from firmware_sim.plant import PeriodStepper, S, initial_state, plant_params
+from firmware_sim.profiles import check_profile
+from firmware_sim.rig import Outgoing, Rig
 from firmware_sim.summary import EmulatorSummary, RigCounts
 
 CODEC = Codec.load()

@@ -1,4 +1,4 @@
-"""The emulator's functional core (firmware_sim.emulator.Rig), fed frames by hand, no processes."""
+"""The emulator's functional core (firmware_sim.rig.Rig), fed frames by hand, no processes."""
 
 from __future__ import annotations
 
@@ -18,8 +18,8 @@ from dadhil.protocol.codec import (
     EncoderStatus,
 )
 from dadhil.protocol.encoder import quantize
-from firmware_sim.emulator import Outgoing, Rig, load_torque
 from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
+from firmware_sim.rig import Outgoing, Rig, load_torque
 from firmware_sim.summary import Rejections, RigCounts, WatchdogTrips
 
 CODEC = Codec.load()

@@ -10,7 +10,7 @@ measures, in about a second and in this process:
   workplace (``for i in range(10**7): s += i``: 0.6 s on a good day);
 * the **wake-up latency** of a sleep to an absolute deadline (how late the
   timer wakes a node: what every period of both nodes starts with);
-* each **node's cycle** at 1 kHz: the emulator's core (:class:`~firmware_sim.emulator.Rig`)
+* each **node's cycle** at 1 kHz: the emulator's core (:class:`~firmware_sim.rig.Rig`)
   and the controller's (:class:`~dadhil.node.supervisor.Supervisor`) in lockstep
   over a real unixcan bus, one period each: receive, decide, encode, send. Wall
   time per cycle, because a CPU quota (``tools/slow-host.sh``) shows only there;
@@ -43,7 +43,7 @@ import numpy as np
 from dadhil.config import Scenario, load_scenario
 from dadhil.node.supervisor import Phase, Supervisor, SupervisorOptions
 from dadhil.protocol.codec import Codec
-from firmware_sim.emulator import Rig
+from firmware_sim.rig import Rig
 
 RATES_HZ = (1000.0, 500.0, 250.0)
 """The loop rates a host is tried at, fastest first."""
