@@ -4,22 +4,23 @@ What it is for
     :class:`Rig` is the rig when there is no rig: the truth plant
     (:mod:`firmware_sim.plant`), two drives (dadhil's drive firmware,
     :mod:`firmware_sim.drive`, or ODrive axes, :mod:`firmware_sim.odrive`), the
-    load encoder node, the fault plan (:mod:`firmware_sim.faults`) and the E2E
-    receiver, with no clock and no bus. Frames go in at the current plant time
-    (:meth:`Rig.receive`); every call that moves plant time returns the frames
-    to send (:class:`Outgoing`) and collects what happened (transitions, log
-    lines, the counts of :class:`~firmware_sim.summary.RigCounts`). The shell
-    that gives it a bus and a clock is :mod:`firmware_sim.emulator`; the
-    profiles and releases it is built with are :mod:`firmware_sim.profiles`.
-    It imports the plant, the codec and the scenario, never the controller.
+    load encoder node (:mod:`firmware_sim.encoder`), the fault plan
+    (:mod:`firmware_sim.faults`) and the E2E receiver, with no clock and no
+    bus. Frames go in at the current plant time (:meth:`Rig.receive`); every
+    call that moves plant time returns the frames to send (:class:`Outgoing`)
+    and collects what happened (transitions, log lines, the counts of
+    :class:`~firmware_sim.summary.RigCounts`). The shell that gives it a bus
+    and a clock is :mod:`firmware_sim.emulator`; the profiles and releases it
+    is built with are :mod:`firmware_sim.profiles`. It imports the plant, the
+    codec and the scenario, never the controller.
 
 Limits
     One object plays all three nodes: frames come out in a fixed order
     (ENC_POS, DRV1_STATUS, DRV2_STATUS, then delayed ones), without
-    arbitration. The encoder velocity is a difference of readings over
-    :data:`VELOCITY_WINDOW_S`, with its quantization and lag. With the odrive
-    profile, fault injection is limited to what the profile has (frame faults
-    on ENC_POS, bus silence, encoder and backlash faults).
+    arbitration. The encoder velocity is a difference of readings over 4 ms,
+    with its quantization and lag. With the odrive profile, fault injection is
+    limited to what the profile has (frame faults on ENC_POS, bus silence,
+    encoder and backlash faults).
 """
 
 from __future__ import annotations
@@ -27,11 +28,8 @@ from __future__ import annotations
 import heapq
 import logging
 import math
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
-
-import numpy as np
 
 from dadhil.config import Scenario
 from dadhil.protocol import odrive as od
@@ -39,14 +37,14 @@ from dadhil.protocol.codec import (
     Codec,
     ControllerState,
     DriveState,
-    EncoderStatus,
     EstopReason,
     FrameError,
     Node,
 )
-from dadhil.protocol.encoder import TWO_PI, quantize
+from dadhil.protocol.encoder import TWO_PI
 from dadhil.protocol.odrive import AxisState, OdriveCmd
 from firmware_sim.drive import DriveFirmware, DriveTiming, Transition
+from firmware_sim.encoder import EncoderNode
 from firmware_sim.faults import EMULATOR_RECEIVES, EMULATOR_SENDS, FaultPlan
 from firmware_sim.odrive import OdriveAxis, OdriveTiming, OdriveTransition
 from firmware_sim.plant import (
@@ -75,7 +73,6 @@ from firmware_sim.summary import (
 
 __all__ = [
     "NEVER_J",
-    "VELOCITY_WINDOW_S",
     "Outgoing",
     "Rig",
     "default_preload",
@@ -92,8 +89,6 @@ ODRIVE_RECEIVES = (
 """The CAN Simple commands an emulated axis acts on."""
 ODRIVE_SENDS = (OdriveCmd.HEARTBEAT, OdriveCmd.GET_ENCODER_ESTIMATES)
 """The cyclic CAN Simple messages each emulated axis sends."""
-VELOCITY_WINDOW_S = 0.004
-"""Window of the encoder node's velocity estimate (position difference over it)."""
 NEVER_J = 1 << 62
 """A plant sub-step no run reaches: the time of what is never due."""
 
@@ -139,12 +134,8 @@ class Rig:
     :attr:`log_lines` (the shell drains them), transitions in
     :attr:`transitions`.
 
-    Encoder node: reading = ``quantize(theta + noise)`` after encoder faults;
-    velocity = difference of the readings over :data:`VELOCITY_WINDOW_S`
-    (rounded to whole periods, at least one) times the count size, i.e. what
-    a real encoder node computes, with its quantization (one count over 4 ms
-    is 0.096 rad/s at 2^14 counts/rev) and about 2 ms of lag; it saturates at
-    the DBC range and then reports ``VELOCITY_SATURATED``.
+    The load encoder node is an :class:`~firmware_sim.encoder.EncoderNode`
+    (:attr:`encoder`), sampled at every encoder period.
 
     Start fixture (docs/design.md §5): a brake holds the plant in the
     scenario's initial state, preloaded with ``preload_nm`` (None: the
@@ -289,15 +280,14 @@ class Rig:
         self.status_every = max(1, round(status_cycle / self.dt))
         self._next_status_j = 0
         self._limits = [0, 0]
-        self.cpr = scenario.encoder.counts_per_rev
-        self._count_rad = TWO_PI / self.cpr
-        self._vel_lo, self._vel_hi = codec.limits("ENC_POS", "Velocity")
-        window = max(1, round(VELOCITY_WINDOW_S / self.period))
-        self._enc_hist: deque[tuple[int, int]] = deque(maxlen=window + 1)
-        self._noise_sd = scenario.encoder.noise_rad
-        # The offline simulation's noise stream: default_rng(seed), one draw per
-        # sample from t = 0 (equal to it when the release is at t = 0).
-        self._noise = np.random.default_rng(scenario.seed)
+        self.encoder = EncoderNode(
+            scenario.encoder,
+            scenario.seed,
+            self.period,
+            self.dt,
+            codec.limits("ENC_POS", "Velocity"),
+        )
+        self.cpr = self.encoder.cpr
         self._frozen: dict[str, int] = {}
         self._outbox: list[tuple[int, int, str, bytes]] = []
         self._inbox: list[tuple[int, int, int, bytes]] = []
@@ -626,19 +616,7 @@ class Rig:
     def _sample(self, s: float) -> list[Outgoing]:
         out: list[Outgoing] = []
         x = self.x
-        theta = float(x[S.THETA])
-        if self._noise_sd > 0:
-            theta += float(self._noise.normal(0.0, self._noise_sd))
-        counts = quantize(self.plan.encoder_reading(theta, s), self.cpr)
-        hist = self._enc_hist
-        hist.append((self.j, counts))
-        j0, c0 = hist[0]
-        velocity = 0.0
-        if j0 != self.j:
-            velocity = (counts - c0) * self._count_rad / ((self.j - j0) * self.dt)
-        status = EncoderStatus.OK
-        if not self._vel_lo <= velocity <= self._vel_hi:
-            status = EncoderStatus.VELOCITY_SATURATED
+        counts, velocity, status = self.encoder.sample(self.j, float(x[S.THETA]), s, self.plan)
         frame = self._transmit("ENC_POS", s, counts, velocity, int(status))
         if frame is not None:
             out.append(frame)
