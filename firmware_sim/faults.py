@@ -34,15 +34,18 @@ ESTOP) alike: a received frame is treated as if the bus had done it before the
 drive saw it. ``probability`` is always the per-frame chance (1.0: every
 frame of the window).
 
-Validation against the CAN database (names of messages and fault bits) is
-:func:`validate_faults`; it raises one-line :class:`~dadhil.errors.ConfigError`.
+:class:`FrameFates` carries a plan's frame faults out on the rig's frames in
+plant sub-steps (drop, corrupt, hold back until due). Validation against the CAN
+database (names of messages and fault bits) is :func:`validate_faults`; it raises
+one-line :class:`~dadhil.errors.ConfigError`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from typing import Any, get_type_hints
 
 import numpy as np
@@ -56,6 +59,7 @@ __all__ = [
     "EMULATOR_SENDS",
     "FaultPlan",
     "FrameFate",
+    "FrameFates",
     "parse_fault_option",
     "validate_faults",
 ]
@@ -342,6 +346,88 @@ class FaultPlan:
     def describe(self) -> list[str]:
         """One human line per fault, for the start-up log."""
         return [_describe(f) for f in self.faults]
+
+
+class FrameFates:
+    """A :class:`FaultPlan`'s frame faults carried out on frames, in plant sub-steps.
+
+    The rig hands every frame here, both ways, with the scenario time ``s``
+    (the fault windows) and its sub-step ``j``. A message without frame faults
+    passes untouched; otherwise the plan draws its fate: a dropped frame is
+    gone, a corrupted one has its CRC byte inverted (a frame too short to have
+    one passes unchanged), a delayed one is held ``round(delay_s / step_s)``
+    sub-steps and comes back from :meth:`due_received` or :meth:`due_sent`
+    (ties in the order they were held; a delay under half a sub-step is none).
+
+    Args:
+        plan: the run's faults.
+        crc_byte: the index of each message's CRC byte, by name.
+        step_s: the plant's sub-step.
+    """
+
+    def __init__(self, plan: FaultPlan, crc_byte: Mapping[str, int], step_s: float) -> None:
+        self.plan = plan
+        self._crc_byte = crc_byte
+        self._dt = step_s
+        self._received: list[tuple[int, int, int, bytes]] = []  # (due, seq, frame ID, data)
+        self._sent: list[tuple[int, int, str, bytes]] = []  # (due, seq, name, data)
+        self._seq = 0
+
+    def received(self, name: str, frame_id: int, data: bytes, s: float, j: int) -> bytes | None:
+        """A received frame to handle now (maybe corrupted), or None: lost, or held back."""
+        return self._fate(name, data, s, j, self._received, frame_id)
+
+    def sent(self, name: str, data: bytes, s: float, j: int) -> bytes | None:
+        """A frame to send now (maybe corrupted), or None: lost, or held back."""
+        return self._fate(name, data, s, j, self._sent, name)
+
+    def due_received(self, j: int) -> Iterator[tuple[int, bytes]]:
+        """The held received frames due at sub-step ``j``: ``(frame ID, data)``, in order."""
+        held = self._received
+        while held and held[0][0] <= j:
+            _, _, frame_id, data = heapq.heappop(held)
+            yield frame_id, data
+
+    def due_sent(self, j: int) -> Iterator[tuple[str, bytes]]:
+        """The held frames to send due at sub-step ``j``: ``(name, data)``, in order."""
+        held = self._sent
+        while held and held[0][0] <= j:
+            _, _, name, data = heapq.heappop(held)
+            yield name, data
+
+    def next_sent_j(self) -> int | None:
+        """Sub-step of the next held frame to send (None: none held)."""
+        return self._sent[0][0] if self._sent else None
+
+    def next_j(self) -> int | None:
+        """Sub-step of the next held frame either way (None: none held)."""
+        due = [held[0][0] for held in (self._received, self._sent) if held]
+        return min(due) if due else None
+
+    def _fate(
+        self, name: str, data: bytes, s: float, j: int, held: list[Any], key: Any
+    ) -> bytes | None:
+        if not self.plan.has_frame_faults(name):
+            return data
+        fate = self.plan.frame_fate(name, s)
+        if fate.drop:
+            return None
+        if fate.corrupt:
+            data = self._corrupt(name, data)
+        steps = round(fate.delay_s / self._dt)
+        if steps > 0:
+            self._seq += 1
+            heapq.heappush(held, (j + steps, self._seq, key, data))
+            return None
+        return data
+
+    def _corrupt(self, name: str, data: bytes) -> bytes:
+        index = self._crc_byte[name]
+        if index >= len(data):
+            return data
+        spoiled = bytearray(data)
+        spoiled[index] ^= 0xFF
+        return bytes(spoiled)
 
 
 def _describe(f: FaultConfig) -> str:

@@ -25,7 +25,6 @@ Limits
 
 from __future__ import annotations
 
-import heapq
 import logging
 import math
 from dataclasses import dataclass
@@ -45,7 +44,7 @@ from dadhil.protocol.encoder import TWO_PI
 from dadhil.protocol.odrive import AxisState, OdriveCmd
 from firmware_sim.drive import DriveFirmware, DriveTiming, Transition
 from firmware_sim.encoder import EncoderNode
-from firmware_sim.faults import EMULATOR_RECEIVES, EMULATOR_SENDS, FaultPlan
+from firmware_sim.faults import EMULATOR_RECEIVES, EMULATOR_SENDS, FaultPlan, FrameFates
 from firmware_sim.odrive import OdriveAxis, OdriveTiming, OdriveTransition
 from firmware_sim.plant import (
     P,
@@ -265,7 +264,6 @@ class Rig:
             for cmd, name in names.items():
                 self._tx_ids[name] = od.frame_id(a.node_id, cmd)
         sends += tuple(name for names in self._axis_names for name in names.values())
-        self._crc_byte = {name: codec.message(name).crc_byte for name in codec.messages}
         self._e2e_timeout = {
             "DRV1_CMD": em.command_watchdog_s,
             "DRV2_CMD": em.command_watchdog_s,
@@ -274,6 +272,9 @@ class Rig:
         }
         self._last_valid: dict[str, float] = {}
         self.plan = FaultPlan(scenario.faults, scenario.seed)
+        # Drops, corruptions and delays both ways; the delayed frames wait there.
+        crc_byte = {name: codec.message(name).crc_byte for name in codec.messages}
+        self.fates = FrameFates(self.plan, crc_byte, self.dt)
         self.disturbances = scenario.disturbances
         self.load = 0.0
         status_cycle = codec.cycle_time_s("DRV1_STATUS") or 0.01
@@ -289,9 +290,6 @@ class Rig:
         )
         self.cpr = self.encoder.cpr
         self._frozen: dict[str, int] = {}
-        self._outbox: list[tuple[int, int, str, bytes]] = []
-        self._inbox: list[tuple[int, int, int, bytes]] = []
-        self._seq = 0
         self.pair = [False, False]
         self.transitions: list[Transition] = []
         self.log_lines: list[tuple[int, str]] = []
@@ -344,9 +342,7 @@ class Rig:
             self.pair[0] = is_pair = True
         elif frame_id == self._pair_ids[1]:
             self.pair[1] = is_pair = True
-        payload = self._apply_frame_faults(
-            name, bytes(data), self.scenario_time, self._inbox, frame_id
-        )
+        payload = self.fates.received(name, frame_id, bytes(data), self.scenario_time, self.j)
         if payload is not None:
             self._deliver(name, frame_id, payload)
         return is_pair
@@ -369,36 +365,6 @@ class Rig:
         if not self.lockstep:
             self._check_release()
         return is_pair
-
-    def _apply_frame_faults(
-        self, name: str, data: bytes, s: float, queue: list[Any], key: Any
-    ) -> bytes | None:
-        """Injected drop / corruption / delay of one frame, in either direction.
-
-        Returns the (maybe corrupted) frame to handle now, or None when it was
-        dropped or queued on ``queue`` (keyed by ``key``) for its delayed time.
-        """
-        if not self.plan.has_frame_faults(name):
-            return data
-        fate = self.plan.frame_fate(name, s)
-        if fate.drop:
-            return None
-        if fate.corrupt:
-            data = self._corrupt(name, data)
-        steps = round(fate.delay_s / self.dt)
-        if steps > 0:
-            self._seq += 1
-            heapq.heappush(queue, (self.j + steps, self._seq, key, data))
-            return None
-        return data
-
-    def _corrupt(self, name: str, data: bytes) -> bytes:
-        index = self._crc_byte[name]
-        if index >= len(data):
-            return data
-        spoiled = bytearray(data)
-        spoiled[index] ^= 0xFF
-        return bytes(spoiled)
 
     def _deliver(self, name: str, frame_id: int, data: bytes) -> None:
         t = self.t
@@ -494,7 +460,8 @@ class Rig:
 
     def next_send_j(self) -> int:
         """Sub-step at which a delayed frame (or an axis' cyclic frame) is due (realtime wakes)."""
-        nxt = self._outbox[0][0] if self._outbox else NEVER_J
+        held = self.fates.next_sent_j()
+        nxt = NEVER_J if held is None else held
         for axis in self.axes:
             deadline = axis.next_deadline()
             if deadline != math.inf:
@@ -507,10 +474,9 @@ class Rig:
             deadline = timer.next_deadline()
             if deadline != math.inf:
                 nxt = min(nxt, math.ceil(deadline / self.dt - 1e-6))
-        if self._inbox:
-            nxt = min(nxt, self._inbox[0][0])
-        if self._outbox:
-            nxt = min(nxt, self._outbox[0][0])
+        held = self.fates.next_j()
+        if held is not None:
+            nxt = min(nxt, held)
         return max(nxt, self.j + 1)
 
     def _integrate(self, n: int) -> None:
@@ -537,11 +503,9 @@ class Rig:
                         frame = self._emit(self._axis_names[index][f.arbitration_id & 0x1F], f.data)
                         if frame is not None:
                             out.append(frame)
-        while self._inbox and self._inbox[0][0] <= self.j:
-            _, _, frame_id, data = heapq.heappop(self._inbox)
+        for frame_id, data in self.fates.due_received(self.j):
             self._deliver(self._rx_ids[frame_id], frame_id, data)
-        while self._outbox and self._outbox[0][0] <= self.j:
-            _, _, name, data = heapq.heappop(self._outbox)
+        for name, data in self.fates.due_sent(self.j):
             frame = self._emit(name, data)
             if frame is not None:
                 out.append(frame)
@@ -665,7 +629,7 @@ class Rig:
         elif self._frozen:
             self._frozen.pop(name, None)
         counter = encoder.counter
-        data = self._apply_frame_faults(name, encoder.pack(*values), s, self._outbox, name)
+        data = self.fates.sent(name, encoder.pack(*values), s, self.j)
         frame = None if data is None else self._emit(name, data)
         if frame is not None:
             self._last_packed[name] = (frame, counter)
