@@ -39,6 +39,7 @@ from dadhil.protocol.codec import (
     EstopReason,
     FrameError,
     Node,
+    enum_name,
 )
 from dadhil.protocol.encoder import TWO_PI
 from dadhil.protocol.odrive import AxisState, OdriveCmd
@@ -395,7 +396,7 @@ class Rig:
                 self._crossings_at_end = (int(self.x[S.CROSS1]), int(self.x[S.CROSS2]))
         else:  # ESTOP
             source, reason = values
-            detail = f"from {_enum_name(Node, source)}, reason {_enum_name(EstopReason, reason)}"
+            detail = f"from {enum_name(Node, source)}, reason {enum_name(EstopReason, reason)}"
             for drive in self.drives:
                 self._record(drive.estop(t, detail))
         if not self.lockstep:
@@ -707,10 +708,3 @@ class Rig:
                 for i, a in enumerate(self.axes)
             },
         )
-
-
-def _enum_name(enum_cls: Any, value: int) -> str:
-    try:
-        return str(enum_cls(value).name)
-    except ValueError:
-        return str(value)

@@ -41,6 +41,7 @@ from dadhil.protocol.codec import (
     SignalValueError,
     StaleCounterError,
     UnknownIdError,
+    enum_name,
 )
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -532,3 +533,8 @@ def test_bench_tool_writes_its_keys(tmp_path: Path) -> None:
 
 def test_reference_db_is_cantools(codec: Codec) -> None:
     assert isinstance(_reference_db(codec), cantools.database.can.Database)
+
+
+def test_enum_name_shows_a_value_outside_the_table_as_its_number() -> None:
+    assert enum_name(DriveState, int(DriveState.ARMED)) == "ARMED"
+    assert enum_name(EstopReason, 99) == "99"

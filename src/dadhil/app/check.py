@@ -163,6 +163,7 @@ from dadhil.protocol.codec import (
     Node,
     fault_names,
 )
+from dadhil.protocol.codec import enum_name as _enum_name
 from dadhil.protocol.encoder import TWO_PI, counts_to_rad
 from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
 
@@ -934,13 +935,6 @@ def still(angles: Sequence[float], count_rad: float) -> bool:
     if len(angles) < 10:
         return False
     return statistics.pstdev(angles) < 3 * count_rad
-
-
-def _enum_name(enum_cls: Any, value: int) -> str:
-    try:
-        return str(enum_cls(value).name)
-    except ValueError:
-        return str(value)
 
 
 # --------------------------------------------------------------------------- the shell

@@ -114,6 +114,7 @@ __all__ = [
     "UnknownIdError",
     "Values",
     "default_dbc_path",
+    "enum_name",
     "fault_names",
     "required_signals",
 ]
@@ -251,6 +252,17 @@ def fault_names(faults: int) -> str:
     if faults & ~known:
         names.append(hex(faults & ~known))
     return "|".join(names) if names else "NONE"
+
+
+def enum_name(kind: type[enum.Enum], value: int) -> str:
+    """The name of ``value`` in ``kind`` (``"ARMED"``), or the number when it has none.
+
+    For values a peer sent: a number outside the table is shown, not raised.
+    """
+    try:
+        return str(kind(value).name)
+    except ValueError:
+        return str(value)
 
 
 class EncoderStatus(enum.IntEnum):
