@@ -71,8 +71,7 @@ def check_profile(
             raise ConfigError(f"--odrive-nodes: node {node} out of range 0..{od.MAX_NODE_ID}")
         if codec is None:
             continue
-        lo, hi = od.frame_id(node, 0), od.frame_id(node, 0x1F)
-        clash = [name for name in codec.messages if lo <= codec.frame_id(name) <= hi]
+        lo, hi, clash = od.dbc_clash(codec, node)
         if clash:
             raise ConfigError(
                 f"--odrive-nodes: node {node} uses IDs 0x{lo:03X}..0x{hi:03X}, which hold "

@@ -25,6 +25,7 @@ from hypothesis import strategies as st
 from dadhil.errors import ProtocolError
 from dadhil.protocol import odrive as od
 from dadhil.protocol.codec import (
+    Codec,
     DlcError,
     FrameError,
     SignalRangeError,
@@ -319,6 +320,14 @@ def test_split_id_rejects_a_non_standard_id_as_a_frame_error():
         od.split_id(0x800)
     with pytest.raises(UnknownIdError):
         od.split_id(-1)
+
+
+def test_dbc_clash_names_the_dadhil_messages_inside_a_node_s_32_ids():
+    codec = Codec.load()
+    assert od.dbc_clash(codec, 1) == (0x020, 0x03F, [])  # the default nodes are clear
+    assert od.dbc_clash(codec, 2) == (0x040, 0x05F, [])
+    assert od.dbc_clash(codec, 8) == (0x100, 0x11F, ["DRV1_CMD", "DRV2_CMD"])
+    assert od.dbc_clash(codec, 0) == (0x000, 0x01F, ["ESTOP"])
 
 
 # ---------------------------------------------------------------- garbage

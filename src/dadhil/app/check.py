@@ -359,8 +359,7 @@ def check_profile(scenario: Scenario, codec: Codec) -> None:
     if scenario.drive.profile != "odrive":
         return
     for k, node in enumerate(odrive_nodes(scenario), start=1):
-        lo, hi = odrive.frame_id(node, 0), odrive.frame_id(node, 0x1F)
-        clash = [n for n in codec.messages if lo <= codec.frame_id(n) <= hi]
+        lo, hi, clash = odrive.dbc_clash(codec, node)
         if clash:
             raise CheckError(
                 f"drive.odrive_node{k} = {node} of {scenario.source}: its IDs "

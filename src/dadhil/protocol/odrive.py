@@ -59,6 +59,7 @@ from typing import NamedTuple, TypeVar
 
 from dadhil.errors import ProtocolError
 from dadhil.protocol.codec import (
+    Codec,
     DlcError,
     DriveState,
     SignalRangeError,
@@ -84,6 +85,7 @@ __all__ = [
     "ProcedureResult",
     "axis_request",
     "clear_errors",
+    "dbc_clash",
     "drive_state",
     "encoder_estimates",
     "estop",
@@ -304,6 +306,21 @@ def split_id(arbitration_id: int) -> tuple[int, int]:
     if not 0 <= arbitration_id <= _MAX_STANDARD_ID:
         raise UnknownIdError(None, arbitration_id, "not an 11-bit CAN Simple ID")
     return arbitration_id >> CMD_BITS, arbitration_id & _CMD_MASK
+
+
+def dbc_clash(codec: Codec, node_id: int) -> tuple[int, int, list[str]]:
+    """Node ``node_id``'s first and last frame ID, and the messages of ``codec``'s DBC there.
+
+    A node takes the 32 IDs ``node_id << 5 | 0..31``; a DBC message among them
+    would be read as a CAN Simple frame of that node and the other way round, so
+    a drive profile refuses such a node (the emulator's and ``dadhil check``'s).
+    The names come in the DBC's order; none: no clash.
+
+    Raises:
+        ProtocolError: ``node_id`` out of range.
+    """
+    first, last = frame_id(node_id, 0), frame_id(node_id, _CMD_MASK)
+    return first, last, [name for name in codec.messages if first <= codec.frame_id(name) <= last]
 
 
 # ---------------------------------------------------------------- layouts
