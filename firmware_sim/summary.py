@@ -8,8 +8,11 @@ key, and :meth:`EmulatorSummary.from_dict` rebuilds the summary from it, exactly
 counts in plant time (:meth:`firmware_sim.rig.Rig.summary`); in the JSON
 its keys sit at the top level, between ``plant_step_s`` and ``send_errors``.
 
-Pure data: no clock, no bus, no files. ``from_dict`` checks the type of every
-value and raises one :class:`ValueError` naming the key path
+Pure data: no clock, no bus, no files. Every part's ``to_dict`` / ``from_dict``
+is one generic pair driven by its dataclass fields: a field is a JSON key and
+value, read with the checker of its type, unless its metadata names another key
+or a converter (enums by name, nested parts). ``from_dict`` checks the type of
+every value and raises one :class:`ValueError` naming the key path
 (``rejected.DRV1_CMD.crc``), as ``json.loads`` does for malformed text; it
 converts nothing, so a value read back is the value written.
 
@@ -26,8 +29,8 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from dataclasses import dataclass, field, fields
+from typing import Any, NamedTuple, Self, TypeVar, get_type_hints
 
 from dadhil.protocol.codec import DriveState, fault_names
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode
@@ -114,12 +117,26 @@ def _map(value: Any, path: str, item: Callable[[Any, str], _T]) -> dict[str, _T]
     return {str(k): item(v, f"{path}.{k}") for k, v in _obj(value, path).items()}
 
 
+def _list(value: Any, path: str) -> list[Any]:
+    if not isinstance(value, list | tuple):
+        raise _bad(path, "a JSON array", value)
+    return list(value)
+
+
+def _items(value: Any, path: str, item: Callable[[Any, str], _T]) -> tuple[_T, ...]:
+    return tuple(item(v, f"{path}[{i}]") for i, v in enumerate(_list(value, path)))
+
+
 def _counts(value: Any, path: str) -> dict[str, int]:
     return _map(value, path, _int)
 
 
 def _counts_by(value: Any, path: str) -> dict[str, dict[str, int]]:
     return _map(value, path, _counts)
+
+
+def _ints(value: Any, path: str) -> tuple[int, ...]:
+    return _items(value, path, _int)
 
 
 class _Fields:
@@ -133,11 +150,160 @@ class _Fields:
         return read(_get(self.d, key, self.prefix), self.prefix + key)
 
 
+# ---------------------------------------------------------------- fields <-> JSON
+
+
+@dataclass(frozen=True)
+class _Json:
+    """How one field goes to JSON and back (its metadata under ``"json"``).
+
+    ``write`` gives the JSON value, ``read(value, path)`` checks and rebuilds
+    it (both None: by the field's type, :data:`_PLAIN`). ``key`` is the JSON
+    key (None: the field's name). ``omit_default``: left out while it holds
+    its default, and read as the default when missing. ``after``: written
+    right after that key, not in field order. ``flatten``: a part whose keys
+    sit in this object's, read from this same object.
+    """
+
+    write: Callable[[Any], Any] | None = None
+    read: Callable[[Any, str], Any] | None = None
+    key: str | None = None
+    omit_default: bool = False
+    after: str | None = None
+    flatten: bool = False
+
+
+def _same(value: _T) -> _T:
+    return value
+
+
+_PLAIN: dict[Any, tuple[Callable[[Any], Any], Callable[[Any, str], Any]]] = {
+    int: (_same, _int),
+    float: (_same, _num),
+    float | None: (_same, _opt_num),
+    str: (_same, _str),
+    Mapping[str, int]: (dict, _counts),
+    Mapping[str, Mapping[str, int]]: (lambda v: {k: dict(c) for k, c in v.items()}, _counts_by),
+    tuple[int, ...]: (list, _ints),
+}
+"""Writer and reader of each field type that needs no metadata."""
+
+
+def _json(**how: Any) -> dict[str, _Json]:
+    """Field metadata: see :class:`_Json`."""
+    return {"json": _Json(**how)}
+
+
+def _enum(
+    kind: type[_E], read: Callable[[Any, str], Any] | None = None, **how: Any
+) -> dict[str, _Json]:
+    """Metadata of a field holding an enum member, written by its name."""
+    return _json(write=lambda v: v.name, read=read or _member(kind), **how)
+
+
+def _part(kind: type[_Part], optional: bool = False, **how: Any) -> dict[str, _Json]:
+    """Metadata of a field holding a part (``optional``: or None)."""
+
+    def read(v: Any, p: str) -> Any:
+        return None if optional and v is None else kind.from_dict(v, p)
+
+    return _json(write=lambda v: None if v is None else v.to_dict(), read=read, **how)
+
+
+def _parts_by_name(kind: type[_Part], **how: Any) -> dict[str, _Json]:
+    """Metadata of a field holding parts by name (a JSON object of objects)."""
+    return _json(
+        write=lambda v: {name: part.to_dict() for name, part in v.items()},
+        read=lambda v, p: _map(v, p, kind.from_dict),
+        **how,
+    )
+
+
+def _parts_in_order(kind: type[_Part]) -> dict[str, _Json]:
+    """Metadata of a field holding a tuple of parts (a JSON array of objects)."""
+    return _json(
+        write=lambda v: [part.to_dict() for part in v],
+        read=lambda v, p: _items(v, p, kind.from_dict),
+    )
+
+
+class _Key(NamedTuple):
+    """One field of a part as its JSON key, with everything filled in."""
+
+    name: str
+    key: str
+    write: Callable[[Any], Any]
+    read: Callable[[Any, str], Any]
+    how: _Json
+    default: Callable[[], Any]
+
+
+_SPECS: dict[type, tuple[_Key, ...]] = {}
+
+
+def _spec(kind: type) -> tuple[_Key, ...]:
+    """The fields of a part as JSON keys, those without metadata read by their type."""
+    spec = _SPECS.get(kind)
+    if spec is None:
+        hints = get_type_hints(kind)
+        keys = []
+        for f in fields(kind):
+            how = f.metadata.get("json", _Json())
+            write, read = (how.write, how.read) if how.read else _PLAIN[hints[f.name]]
+            assert write is not None
+            default = f.default_factory if callable(f.default_factory) else _const(f.default)
+            keys.append(_Key(f.name, how.key or f.name, write, read, how, default))
+        spec = _SPECS[kind] = tuple(keys)
+    return spec
+
+
+def _const(value: Any) -> Callable[[], Any]:
+    return lambda: value
+
+
+class _Part:
+    """A summary part's JSON form, from its dataclass fields (see :class:`_Json`)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON object, key for key."""
+        out: dict[str, Any] = {}
+        moved: list[tuple[str, str, Any]] = []
+        for k in _spec(type(self)):
+            value = getattr(self, k.name)
+            if k.how.omit_default and value == k.default():
+                continue
+            if k.how.flatten:
+                out.update(k.write(value))
+            elif k.how.after is not None:
+                moved.append((k.how.after, k.key, k.write(value)))
+            else:
+                out[k.key] = k.write(value)
+        for after, key, value in moved:
+            items = list(out.items())
+            at = list(out).index(after) + 1
+            out = dict([*items[:at], (key, value), *items[at:]])
+        return out
+
+    @classmethod
+    def from_dict(cls, d: Any, path: str = "") -> Self:
+        """The part from :meth:`to_dict`'s object; ``path`` names it in errors."""
+        values = _Fields(d, path)
+        kwargs: dict[str, Any] = {}
+        for k in _spec(cls):
+            if k.how.flatten:
+                kwargs[k.name] = k.read(values.d, path)
+            elif k.how.omit_default and k.key not in values.d:
+                kwargs[k.name] = k.default()
+            else:
+                kwargs[k.name] = values(k.key, k.read)
+        return cls(**kwargs)
+
+
 # ---------------------------------------------------------------- the parts
 
 
 @dataclass(frozen=True)
-class Rejections:
+class Rejections(_Part):
     """Received frames that failed the E2E check, by reason."""
 
     dlc: int = 0
@@ -149,55 +315,26 @@ class Rejections:
     def total(self) -> int:
         return self.dlc + self.crc + self.stale + self.counter_jump
 
-    def to_dict(self) -> dict[str, int]:
-        return {
-            "dlc": self.dlc,
-            "crc": self.crc,
-            "stale": self.stale,
-            "counter_jump": self.counter_jump,
-        }
-
-    @classmethod
-    def from_dict(cls, d: Any, path: str = "") -> Rejections:
-        f = _Fields(d, path)
-        return cls(f("dlc", _int), f("crc", _int), f("stale", _int), f("counter_jump", _int))
-
 
 @dataclass(frozen=True)
-class WatchdogTrips:
+class WatchdogTrips(_Part):
     """How often a drive's command watchdog (``TIMEOUT``) and heartbeat watchdog tripped."""
 
-    timeout: int = 0
-    heartbeat: int = 0
-
-    def to_dict(self) -> dict[str, int]:
-        return {"TIMEOUT": self.timeout, "HEARTBEAT": self.heartbeat}
-
-    @classmethod
-    def from_dict(cls, d: Any, path: str = "") -> WatchdogTrips:
-        f = _Fields(d, path)
-        return cls(f("TIMEOUT", _int), f("HEARTBEAT", _int))
+    timeout: int = field(default=0, metadata=_json(key="TIMEOUT"))
+    heartbeat: int = field(default=0, metadata=_json(key="HEARTBEAT"))
 
 
 @dataclass(frozen=True)
-class DriveReport:
+class DriveReport(_Part):
     """A drive at the end of the run: its state and its DRVx_STATUS ``Fault`` bits."""
 
-    state: DriveState
+    state: DriveState = field(metadata=_enum(DriveState, _state))
     faults: int
 
     @property
     def fault_names(self) -> str:
         """The fault bits as ``"TIMEOUT|ESTOP"`` (``"NONE"``)."""
         return fault_names(self.faults)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"state": self.state.name, "faults": self.faults}
-
-    @classmethod
-    def from_dict(cls, d: Any, path: str = "") -> DriveReport:
-        f = _Fields(d, path)
-        return cls(f("state", _state), f("faults", _int))
 
 
 AXIS_TRIP_CAUSES = ("watchdog", "estop", "mode", "refused")
@@ -214,7 +351,7 @@ def axis_error_names(bits: int) -> str:
 
 
 @dataclass(frozen=True)
-class AxisReport:
+class AxisReport(_Part):
     """An ODrive axis at the end of the run (``profile = "odrive"``).
 
     ``node_id`` is its CAN Simple node; ``state``, ``axis_error`` (the
@@ -228,10 +365,10 @@ class AxisReport:
     """
 
     node_id: int
-    state: AxisState
+    state: AxisState = field(metadata=_enum(AxisState))
     axis_error: int
-    control_mode: ControlMode
-    input_mode: InputMode
+    control_mode: ControlMode = field(metadata=_enum(ControlMode))
+    input_mode: InputMode = field(metadata=_enum(InputMode))
     accepted: int
     rejected: Mapping[str, int]
     ignored: int
@@ -247,41 +384,9 @@ class AxisReport:
     def error_names(self) -> str:
         return axis_error_names(self.axis_error)
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "node_id": self.node_id,
-            "state": self.state.name,
-            "axis_error": self.axis_error,
-            "control_mode": self.control_mode.name,
-            "input_mode": self.input_mode.name,
-            "accepted": self.accepted,
-            "rejected": dict(self.rejected),
-            "ignored": self.ignored,
-            "unknown": self.unknown,
-            "unsupported": self.unsupported,
-            "trips": dict(self.trips),
-        }
-
-    @classmethod
-    def from_dict(cls, d: Any, path: str = "") -> AxisReport:
-        f = _Fields(d, path)
-        return cls(
-            node_id=f("node_id", _int),
-            state=f("state", _member(AxisState)),
-            axis_error=f("axis_error", _int),
-            control_mode=f("control_mode", _member(ControlMode)),
-            input_mode=f("input_mode", _member(InputMode)),
-            accepted=f("accepted", _int),
-            rejected=f("rejected", _counts),
-            ignored=f("ignored", _int),
-            unknown=f("unknown", _int),
-            unsupported=f("unsupported", _int),
-            trips=f("trips", _counts),
-        )
-
 
 @dataclass(frozen=True)
-class TransitionRecord:
+class TransitionRecord(_Part):
     """One drive state change (:class:`firmware_sim.drive.Transition` without its detail text).
 
     JSON keys: ``t``, ``drive``, ``from`` (:attr:`old`), ``to`` (:attr:`new`),
@@ -290,39 +395,15 @@ class TransitionRecord:
 
     t: float
     drive: str
-    old: DriveState
-    new: DriveState
+    old: DriveState = field(metadata=_enum(DriveState, _state, key="from"))
+    new: DriveState = field(metadata=_enum(DriveState, _state, key="to"))
     faults: int
     cause: str
     since_s: float | None = None
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "t": self.t,
-            "drive": self.drive,
-            "from": self.old.name,
-            "to": self.new.name,
-            "faults": self.faults,
-            "cause": self.cause,
-            "since_s": self.since_s,
-        }
-
-    @classmethod
-    def from_dict(cls, d: Any, path: str = "") -> TransitionRecord:
-        f = _Fields(d, path)
-        return cls(
-            t=f("t", _num),
-            drive=f("drive", _str),
-            old=f("from", _state),
-            new=f("to", _state),
-            faults=f("faults", _int),
-            cause=f("cause", _str),
-            since_s=f("since_s", _opt_num),
-        )
-
 
 @dataclass(frozen=True)
-class LagStats:
+class LagStats(_Part):
     """How far the realtime sends lagged their deadlines, us (None: no send measured)."""
 
     p50_us: float | None
@@ -330,22 +411,9 @@ class LagStats:
     max_us: float | None
     mean_us: float | None
 
-    def to_dict(self) -> dict[str, float | None]:
-        return {
-            "p50_us": self.p50_us,
-            "p99_us": self.p99_us,
-            "max_us": self.max_us,
-            "mean_us": self.mean_us,
-        }
-
-    @classmethod
-    def from_dict(cls, d: Any, path: str = "") -> LagStats:
-        f = _Fields(d, path)
-        return cls(*(f(key, _opt_num) for key in ("p50_us", "p99_us", "max_us", "mean_us")))
-
 
 @dataclass(frozen=True)
-class RealtimeReport:
+class RealtimeReport(_Part):
     """The realtime loop's timing (a lockstep run has none).
 
     ``epoch_t0`` is plant time 0 in the ``time.time()`` clock (None: the loop
@@ -354,37 +422,15 @@ class RealtimeReport:
     """
 
     epoch_t0: float | None
-    lag: LagStats
+    lag: LagStats = field(metadata=_part(LagStats))
     late_sends: int
     late_threshold_us: float
     skipped_periods: int
     spin_us: float
 
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "epoch_t0": self.epoch_t0,
-            "lag": self.lag.to_dict(),
-            "late_sends": self.late_sends,
-            "late_threshold_us": self.late_threshold_us,
-            "skipped_periods": self.skipped_periods,
-            "spin_us": self.spin_us,
-        }
-
-    @classmethod
-    def from_dict(cls, d: Any, path: str = "") -> RealtimeReport:
-        f = _Fields(d, path)
-        return cls(
-            epoch_t0=f("epoch_t0", _opt_num),
-            lag=f("lag", LagStats.from_dict),
-            late_sends=f("late_sends", _int),
-            late_threshold_us=f("late_threshold_us", _num),
-            skipped_periods=f("skipped_periods", _int),
-            spin_us=f("spin_us", _num),
-        )
-
 
 @dataclass(frozen=True)
-class RigCounts:
+class RigCounts(_Part):
     """What the rig's core counted in plant time (:meth:`firmware_sim.rig.Rig.summary`).
 
     Frames ``sent`` and ``received`` (valid ones) by message name; rejected
@@ -396,87 +442,34 @@ class RigCounts:
     first 1000 drive state changes. The truth plant's
     ``backlash_half_gap_rad`` at the end and ``gap_crossings_per_mesh`` (times
     each mesh entered its gap) are what a controller cannot see. ``axes``: the
-    ODrive axes by drive name (``profile = "odrive"``; empty otherwise).
+    ODrive axes by drive name (``profile = "odrive"``; empty otherwise, and
+    then not in the JSON).
     """
 
     plant_time_s: float
     released_at_s: float | None
     sent: Mapping[str, int]
     received: Mapping[str, int]
-    rejected: Mapping[str, Rejections]
-    rejected_by_reason: Rejections
+    rejected: Mapping[str, Rejections] = field(metadata=_parts_by_name(Rejections))
+    rejected_by_reason: Rejections = field(metadata=_part(Rejections))
     ignored_frames: int
-    watchdog_trips: Mapping[str, WatchdogTrips]
+    watchdog_trips: Mapping[str, WatchdogTrips] = field(metadata=_parts_by_name(WatchdogTrips))
     fault_trips: Mapping[str, Mapping[str, int]]
-    drives: Mapping[str, DriveReport]
+    drives: Mapping[str, DriveReport] = field(metadata=_parts_by_name(DriveReport))
     faults_injected: Mapping[str, Mapping[str, int]]
-    transitions: tuple[TransitionRecord, ...]
+    transitions: tuple[TransitionRecord, ...] = field(metadata=_parts_in_order(TransitionRecord))
     backlash_half_gap_rad: float
     gap_crossings_per_mesh: tuple[int, ...]
-    axes: Mapping[str, AxisReport] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "plant_time_s": self.plant_time_s,
-            "released_at_s": self.released_at_s,
-            "sent": dict(self.sent),
-            "received": dict(self.received),
-            "rejected": {name: r.to_dict() for name, r in self.rejected.items()},
-            "rejected_by_reason": self.rejected_by_reason.to_dict(),
-            "ignored_frames": self.ignored_frames,
-            "watchdog_trips": {name: w.to_dict() for name, w in self.watchdog_trips.items()},
-            "fault_trips": {name: dict(t) for name, t in self.fault_trips.items()},
-            "drives": {name: d.to_dict() for name, d in self.drives.items()},
-            "faults_injected": {kind: dict(per) for kind, per in self.faults_injected.items()},
-            "transitions": [tr.to_dict() for tr in self.transitions],
-            "backlash_half_gap_rad": self.backlash_half_gap_rad,
-            "gap_crossings_per_mesh": list(self.gap_crossings_per_mesh),
-            **({"axes": {name: a.to_dict() for name, a in self.axes.items()}} if self.axes else {}),
-        }
-
-    @classmethod
-    def from_dict(cls, d: Any, path: str = "") -> RigCounts:
-        f = _Fields(d, path)
-        return cls(
-            plant_time_s=f("plant_time_s", _num),
-            released_at_s=f("released_at_s", _opt_num),
-            sent=f("sent", _counts),
-            received=f("received", _counts),
-            rejected=f("rejected", lambda v, p: _map(v, p, Rejections.from_dict)),
-            rejected_by_reason=f("rejected_by_reason", Rejections.from_dict),
-            ignored_frames=f("ignored_frames", _int),
-            watchdog_trips=f("watchdog_trips", lambda v, p: _map(v, p, WatchdogTrips.from_dict)),
-            fault_trips=f("fault_trips", _counts_by),
-            drives=f("drives", lambda v, p: _map(v, p, DriveReport.from_dict)),
-            faults_injected=f("faults_injected", _counts_by),
-            transitions=f("transitions", _transitions),
-            backlash_half_gap_rad=f("backlash_half_gap_rad", _num),
-            gap_crossings_per_mesh=f("gap_crossings_per_mesh", _ints),
-            axes=f("axes", lambda v, p: _map(v, p, AxisReport.from_dict)) if "axes" in f.d else {},
-        )
-
-
-def _list(value: Any, path: str) -> list[Any]:
-    if not isinstance(value, list | tuple):
-        raise _bad(path, "a JSON array", value)
-    return list(value)
-
-
-def _transitions(value: Any, path: str) -> tuple[TransitionRecord, ...]:
-    return tuple(
-        TransitionRecord.from_dict(v, f"{path}[{i}]") for i, v in enumerate(_list(value, path))
+    axes: Mapping[str, AxisReport] = field(
+        default_factory=dict, metadata=_parts_by_name(AxisReport, omit_default=True)
     )
-
-
-def _ints(value: Any, path: str) -> tuple[int, ...]:
-    return tuple(_int(v, f"{path}[{i}]") for i, v in enumerate(_list(value, path)))
 
 
 # ---------------------------------------------------------------- the summary
 
 
 @dataclass(frozen=True)
-class EmulatorSummary:
+class EmulatorSummary(_Part):
     """The result of one emulator run (:meth:`firmware_sim.emulator.Emulator.run`).
 
     ``timing`` is ``"realtime"`` or ``"lockstep"``; ``stop_reason`` says why
@@ -487,6 +480,11 @@ class EmulatorSummary:
     ``cpu_s``: the run's wall and CPU time, ``cpu_fraction`` their ratio
     (None without wall time); ``realtime``: None in lockstep; ``profile``:
     what the drives speak, ``"dadhil"`` (the DBC) or ``"odrive"`` (CAN Simple).
+
+    :meth:`to_dict` is the JSON object of ``--json``: the rig's keys at the top
+    level, ``realtime`` only when there is one, ``profile`` only when it is not
+    ``"dadhil"`` (see the module docstring); :meth:`from_dict` takes
+    ``json.loads`` of such a file.
     """
 
     scenario: str
@@ -495,62 +493,20 @@ class EmulatorSummary:
     stop_reason: str
     period_s: float
     plant_step_s: float
-    rig: RigCounts
+    rig: RigCounts = field(metadata=_part(RigCounts, flatten=True))
     send_errors: Mapping[str, int]
     wall_s: float
     cpu_s: float
     cpu_fraction: float | None
-    realtime: RealtimeReport | None = None
-    profile: str = "dadhil"
+    realtime: RealtimeReport | None = field(
+        default=None, metadata=_part(RealtimeReport, optional=True, omit_default=True)
+    )
+    profile: str = field(default="dadhil", metadata=_json(omit_default=True, after="scenario"))
 
     @property
     def gap_crossings(self) -> int:
         """Times the truth plant's meshes entered their gaps, both meshes together."""
         return sum(self.rig.gap_crossings_per_mesh)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The JSON object of ``--json``: the rig's keys at the top level, ``realtime`` if any.
-
-        ``profile`` is written only when it is not ``"dadhil"`` (see the module docstring).
-        """
-        out: dict[str, Any] = {
-            "scenario": self.scenario,
-            **({} if self.profile == "dadhil" else {"profile": self.profile}),
-            "timing": self.timing,
-            "seed": self.seed,
-            "stop_reason": self.stop_reason,
-            "period_s": self.period_s,
-            "plant_step_s": self.plant_step_s,
-            **self.rig.to_dict(),
-            "send_errors": dict(self.send_errors),
-            "wall_s": self.wall_s,
-            "cpu_s": self.cpu_s,
-            "cpu_fraction": self.cpu_fraction,
-        }
-        if self.realtime is not None:
-            out["realtime"] = self.realtime.to_dict()
-        return out
-
-    @classmethod
-    def from_dict(cls, d: Any) -> EmulatorSummary:
-        """The summary from :meth:`to_dict`'s object (``json.loads`` of a ``--json`` file)."""
-        f = _Fields(d)
-        realtime = f.d.get("realtime")
-        return cls(
-            scenario=f("scenario", _str),
-            timing=f("timing", _str),
-            seed=f("seed", _int),
-            stop_reason=f("stop_reason", _str),
-            period_s=f("period_s", _num),
-            plant_step_s=f("plant_step_s", _num),
-            rig=RigCounts.from_dict(f.d),
-            send_errors=f("send_errors", _counts),
-            wall_s=f("wall_s", _num),
-            cpu_s=f("cpu_s", _num),
-            cpu_fraction=f("cpu_fraction", _opt_num),
-            realtime=None if realtime is None else f("realtime", RealtimeReport.from_dict),
-            profile=f("profile", _str) if "profile" in f.d else "dadhil",
-        )
 
 
 def format_summary(summary: EmulatorSummary) -> str:
