@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from dadhil.errors import ProtocolError
 from dadhil.protocol import odrive as od
+from dadhil.protocol.codec import Codec
 from dadhil.protocol.errors import (
     DlcError,
     FrameError,
@@ -319,6 +320,21 @@ def test_split_id_rejects_a_non_standard_id_as_a_frame_error():
         od.split_id(0x800)
     with pytest.raises(UnknownIdError):
         od.split_id(-1)
+
+
+def test_a_node_s_32_ids_and_the_dadhil_messages_among_them():
+    codec = Codec.load()
+
+    def clash(node: int) -> tuple[int, int, list[str]]:
+        lo, hi = od.node_ids(node)
+        return lo, hi, codec.messages_between(lo, hi)
+
+    assert clash(1) == (0x020, 0x03F, [])  # the default nodes are clear
+    assert clash(2) == (0x040, 0x05F, [])
+    assert clash(8) == (0x100, 0x11F, ["DRV1_CMD", "DRV2_CMD"])
+    assert clash(0) == (0x000, 0x01F, ["ESTOP"])
+    with pytest.raises(ProtocolError):
+        od.node_ids(od.MAX_NODE_ID + 1)
 
 
 # ---------------------------------------------------------------- garbage

@@ -19,7 +19,6 @@ import statistics
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import can
 
@@ -32,7 +31,7 @@ from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import TWO_PI, counts_to_rad
 from dadhil.protocol.errors import FrameError
 from dadhil.protocol.odrive import AxisError, AxisState, OdriveCmd
-from dadhil.protocol.values import ControllerState, DriveState, fault_names
+from dadhil.protocol.values import ControllerState, DriveState, enum_name, fault_names
 
 log = logging.getLogger("dadhil.check")
 
@@ -181,8 +180,8 @@ def check_profile(scenario: Scenario, codec: Codec) -> None:
     if scenario.drive.profile != "odrive":
         return
     for k, node in enumerate(odrive_nodes(scenario.drive), start=1):
-        lo, hi = odrive.frame_id(node, 0), odrive.frame_id(node, 0x1F)
-        clash = [n for n in codec.messages if lo <= codec.frame_id(n) <= hi]
+        lo, hi = odrive.node_ids(node)
+        clash = codec.messages_between(lo, hi)
         if clash:
             raise CheckError(
                 f"drive.odrive_node{k} = {node} of {scenario.source}: its IDs "
@@ -262,7 +261,7 @@ def judge_other_controller(states: Sequence[int], axis_commands: int = 0) -> Ite
         return Item("other controller", Verdict.PASS, "none", "")
     parts = []
     if states:
-        names = sorted({_enum_name(ControllerState, s) for s in states})
+        names = sorted({enum_name(ControllerState, s) for s in states})
         parts.append(f"{len(states)} CTRL_HEARTBEAT ({', '.join(names)})")
     if axis_commands:
         parts.append(f"{axis_commands} ODrive commands to our nodes")
@@ -306,7 +305,7 @@ def judge_drive(drive: int, state: int | None, faults: int) -> Item:
     name = f"DRV{drive} state"
     if state is None:
         return Item(name, Verdict.SKIP, "not heard", "")
-    st = _enum_name(DriveState, state)
+    st = enum_name(DriveState, state)
     value = f"{st}, faults {fault_names(faults)}"
     figures = {"state": st, "faults": faults}
     if state == DriveState.FAULT:
@@ -351,7 +350,7 @@ def judge_axis(drive: int, axis: AxisObservation, channel: str = "can0") -> Item
     name = f"DRV{drive} state"
     if axis.state is None:
         return Item(name, Verdict.SKIP, "not heard", "")
-    st = _enum_name(AxisState, axis.state)
+    st = enum_name(AxisState, axis.state)
     flags = axis_error_names(axis.error)
     value = f"{st}, axis error {flags} (ODrive node {axis.node_id})"
     figures = {"state": st, "axis_error": axis.error, "node_id": axis.node_id}
@@ -563,13 +562,6 @@ def judge_passive(
     )
     items.append(judge_busload(bus_load(obs.busy_s, obs.window_s)))
     return items
-
-
-def _enum_name(enum_cls: Any, value: int) -> str:
-    try:
-        return str(enum_cls(value).name)
-    except ValueError:
-        return str(value)
 
 
 def listen(

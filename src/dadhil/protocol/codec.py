@@ -413,6 +413,10 @@ class Codec:
     def frame_id(self, name: str) -> int:
         return self.message(name).frame_id
 
+    def messages_between(self, first: int, last: int) -> list[str]:
+        """The DBC's messages whose ID is in ``first..last``, in the DBC's order."""
+        return [name for name in self.messages if first <= self.frame_id(name) <= last]
+
     def cycle_time_s(self, name: str) -> float | None:
         """GenMsgCycleTime of a message in seconds; None for event messages."""
         return self.message(name).cycle_time_s

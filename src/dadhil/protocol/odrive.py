@@ -302,6 +302,19 @@ def split_id(arbitration_id: int) -> tuple[int, int]:
     return arbitration_id >> CMD_BITS, arbitration_id & _CMD_MASK
 
 
+def node_ids(node_id: int) -> tuple[int, int]:
+    """Node ``node_id``'s first and last frame ID: the 32 IDs ``node_id << 5 | 0..31``.
+
+    A DBC message among them would be read as a CAN Simple frame of that node and
+    the other way round, so a drive profile refuses such a node (the emulator's and
+    ``dadhil check``'s, with :meth:`~dadhil.protocol.codec.Codec.messages_between`).
+
+    Raises:
+        ProtocolError: ``node_id`` out of range.
+    """
+    return frame_id(node_id, 0), frame_id(node_id, _CMD_MASK)
+
+
 # ---------------------------------------------------------------- layouts
 
 _HEARTBEAT = struct.Struct("<IBBBx")  # error, state, procedure result, flag byte, reserved

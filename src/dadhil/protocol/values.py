@@ -165,3 +165,14 @@ class Estop(NamedTuple):
 TypedValue = DriveCommand | EncoderPosition | DriveStatus | Heartbeat | Estop
 Values = tuple[Any, ...]
 """Physical values of one frame in field order (ints for integer signals)."""
+
+
+def enum_name(kind: type[enum.Enum], value: int) -> str:
+    """The name of ``value`` in ``kind`` (``"ARMED"``), or the number when it has none.
+
+    For values a peer sent: a number outside the table is shown, not raised.
+    """
+    try:
+        return str(kind(value).name)
+    except ValueError:
+        return str(value)
