@@ -44,9 +44,10 @@ from dadhil.bus.shell import lower_timer_slack
 from dadhil.bus.timing import summary_us
 from dadhil.config import Scenario
 from dadhil.protocol.codec import Codec
+from dadhil.protocol.frame import Frame
 from firmware_sim.plant import advance
 from firmware_sim.profiles import DEFAULT_ODRIVE_NODES
-from firmware_sim.rig import NEVER_J, Outgoing, Rig
+from firmware_sim.rig import NEVER_J, Rig
 from firmware_sim.summary import EmulatorSummary, LagStats, RealtimeReport
 
 __all__ = ["Emulator"]
@@ -222,31 +223,32 @@ class Emulator:
 
     # ------------------------------------------------------------ I/O helpers
 
-    def _send(self, frames: list[Outgoing]) -> None:
+    def _send(self, frames: list[Frame]) -> None:
         if frames:
             self._send_messages(self._messages(frames))
 
     @staticmethod
-    def _messages(frames: list[Outgoing]) -> list[tuple[Outgoing, can.Message]]:
+    def _messages(frames: list[Frame]) -> list[tuple[Frame, can.Message]]:
         return [
-            (f, can.Message(arbitration_id=f.frame_id, data=f.data, is_extended_id=False))
+            (f, can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
             for f in frames
         ]
 
-    def _send_messages(self, messages: list[tuple[Outgoing, can.Message]]) -> None:
+    def _send_messages(self, messages: list[tuple[Frame, can.Message]]) -> None:
         bus = self.bus
         timeout = self.send_timeout_s
         for frame, msg in messages:
             try:
                 bus.send(msg, timeout=timeout)
             except can.CanError as exc:
-                self.send_errors[frame.name] = self.send_errors.get(frame.name, 0) + 1
-                if frame.name not in self._send_error_logged:
-                    self._send_error_logged.add(frame.name)
+                name = self.rig.name_of(frame.arbitration_id)
+                self.send_errors[name] = self.send_errors.get(name, 0) + 1
+                if name not in self._send_error_logged:
+                    self._send_error_logged.add(name)
                     log.warning(
                         "t=%.4f s send of %s failed: %s (further failures counted)",
                         self.rig.t,
-                        frame.name,
+                        name,
                         exc,
                     )
 

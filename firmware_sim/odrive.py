@@ -72,10 +72,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 from dadhil.protocol import odrive as od
 from dadhil.protocol.errors import FrameError, UnknownIdError
+from dadhil.protocol.frame import Frame
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode, OdriveCmd
 
 __all__ = [
@@ -109,13 +109,6 @@ class OdriveTiming:
                 raise ValueError(f"OdriveTiming.{name} must be finite and >= 0, got {value!r}")
         if self.enable_watchdog and self.watchdog_timeout_s <= 0:
             raise ValueError("OdriveTiming.watchdog_timeout_s must be > 0 when enabled")
-
-
-class Frame(NamedTuple):
-    """A frame the axis sends: standard 11-bit arbitration ID and payload."""
-
-    arbitration_id: int
-    data: bytes
 
 
 @dataclass(frozen=True)

@@ -7,7 +7,7 @@ What it is for
     load encoder node (:mod:`firmware_sim.encoder`), the fault plan
     (:mod:`firmware_sim.faults`) and the E2E receiver, with no clock and no
     bus. Frames go in at the current plant time (:meth:`Rig.receive`); every
-    call that moves plant time returns the frames to send (:class:`Outgoing`)
+    call that moves plant time returns the frames to send (:class:`Frame`)
     and collects what happened (transitions, log lines, the counts of
     :class:`~firmware_sim.summary.RigCounts`). The shell that gives it a bus
     and a clock is :mod:`firmware_sim.emulator`; the profiles and releases it
@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
 from typing import Any
 
 from dadhil.config import Scenario
@@ -35,6 +34,7 @@ from dadhil.protocol import odrive as od
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import TWO_PI
 from dadhil.protocol.errors import FrameError
+from dadhil.protocol.frame import Frame
 from dadhil.protocol.odrive import AxisState, OdriveCmd
 from dadhil.protocol.values import ControllerState, DriveState, EstopReason, Node, enum_name
 from firmware_sim.drive import DriveFirmware, DriveTiming, Transition
@@ -67,7 +67,6 @@ from firmware_sim.summary import (
 
 __all__ = [
     "NEVER_J",
-    "Outgoing",
     "Rig",
     "default_preload",
     "load_torque",
@@ -104,15 +103,6 @@ def odrive_frame_name(node_id: int, cmd: OdriveCmd) -> str:
     return f"Axis{node_id}_{od.MESSAGE_NAMES[cmd]}"
 
 
-@dataclass(frozen=True)
-class Outgoing:
-    """A frame the emulator puts on the bus."""
-
-    frame_id: int
-    data: bytes
-    name: str
-
-
 class Rig:
     """The emulated rig in plant time: the functional core of the emulator.
 
@@ -124,7 +114,7 @@ class Rig:
       :meth:`boundary` itself).
 
     Received frames go to :meth:`receive` at the current plant time. Frames
-    to send come back as lists of :class:`Outgoing`. Log lines collect in
+    to send come back as lists of :class:`Frame`. Log lines collect in
     :attr:`log_lines` (the shell drains them), transitions in
     :attr:`transitions`.
 
@@ -249,7 +239,7 @@ class Rig:
         self._tx = {name: codec.encoder(name, saturate=True) for name in EMULATOR_SENDS}
         # The last frame of each message packed here, with the counter it took: a frame
         # withdrawn before it went out gives its counter back (see withdraw).
-        self._last_packed: dict[str, tuple[Outgoing, int]] = {}
+        self._last_packed: dict[str, tuple[Frame, int]] = {}
         self._tx_ids = {name: codec.frame_id(name) for name in EMULATOR_SENDS}
         sends: tuple[str, ...] = ("ENC_POS",) if odrive else EMULATOR_SENDS
         self._axis_names = [
@@ -258,6 +248,7 @@ class Rig:
         for a, names in zip(self.axes, self._axis_names, strict=True):
             for cmd, name in names.items():
                 self._tx_ids[name] = od.frame_id(a.node_id, cmd)
+        self._names = {fid: name for name, fid in self._tx_ids.items()}
         sends += tuple(name for names in self._axis_names for name in names.values())
         self._e2e_timeout = {
             "DRV1_CMD": em.command_watchdog_s,
@@ -411,9 +402,9 @@ class Rig:
 
     # ------------------------------------------------------------ time
 
-    def advance_to(self, j_target: int) -> list[Outgoing]:
+    def advance_to(self, j_target: int) -> list[Frame]:
         """Realtime: integrate to sub-step ``j_target``, stopping at every timer on the way."""
-        out: list[Outgoing] = []
+        out: list[Frame] = []
         self._run_timers(out)
         while self.j < j_target:
             nxt = min(j_target, self._next_timer_j())
@@ -422,7 +413,7 @@ class Rig:
             self._run_timers(out)
         return out
 
-    def step_period(self) -> list[Outgoing]:
+    def step_period(self) -> list[Frame]:
         """Lockstep: the pair is complete; advance one period and return the next frames."""
         self._check_release()
         stepper = self.stepper
@@ -436,7 +427,7 @@ class Rig:
         self.pair[0] = self.pair[1] = False
         return self.boundary()
 
-    def boundary(self) -> list[Outgoing]:
+    def boundary(self) -> list[Frame]:
         """Frames of the encoder period that starts now; scenario events due now first."""
         s = self.scenario_time
         if self.j_release is not None:
@@ -447,7 +438,7 @@ class Rig:
                 self._record(self.drives[index - 1].inject(self.t, bit))
             if self.plan.has_backlash_growth:
                 self.p[P.ALPHA] = self.plan.backlash_half_gap(self.alpha0, s)
-        late: list[Outgoing] = []
+        late: list[Frame] = []
         self._run_timers(late)
         out = self._sample(s)
         out.extend(late)
@@ -484,7 +475,7 @@ class Rig:
         self._limits[0] |= int(x[S.LIMIT1])
         self._limits[1] |= int(x[S.LIMIT2])
 
-    def _run_timers(self, out: list[Outgoing]) -> None:
+    def _run_timers(self, out: list[Frame]) -> None:
         t = self.t
         for drive in self.drives:
             if drive.next_deadline() <= t + 1e-9:
@@ -572,8 +563,8 @@ class Rig:
         cpr = self.cpr
         return (math.floor(turns * cpr) + 0.5) / cpr, sign * float(x[omega])
 
-    def _sample(self, s: float) -> list[Outgoing]:
-        out: list[Outgoing] = []
+    def _sample(self, s: float) -> list[Frame]:
+        out: list[Frame] = []
         x = self.x
         counts, velocity, status = self.encoder.sample(self.j, float(x[S.THETA]), s, self.plan)
         frame = self._transmit("ENC_POS", s, counts, velocity, int(status))
@@ -616,7 +607,7 @@ class Rig:
                     out.append(frame)
         return out
 
-    def _transmit(self, name: str, s: float, *values: Any) -> Outgoing | None:
+    def _transmit(self, name: str, s: float, *values: Any) -> Frame | None:
         encoder = self._tx[name]
         if self.plan.counter_frozen(name, s):
             frozen = self._frozen.setdefault(name, (encoder.counter - 1) & 15)
@@ -630,25 +621,30 @@ class Rig:
             self._last_packed[name] = (frame, counter)
         return frame
 
-    def withdraw(self, frames: list[Outgoing]) -> None:
+    def withdraw(self, frames: list[Frame]) -> None:
         """Frames emitted but never sent (the shell found their sample stale).
 
         They are uncounted, and the latest frame of a message gives its alive
         counter back: no receiver saw it, so the next frame steps by one.
         """
         for frame in reversed(frames):
-            self.sent[frame.name] -= 1
-            last = self._last_packed.get(frame.name)
+            name = self._names[frame.arbitration_id]
+            self.sent[name] -= 1
+            last = self._last_packed.get(name)
             if last is not None and last[0] is frame:
-                self._tx[frame.name].reset(last[1])
-                del self._last_packed[frame.name]
+                self._tx[name].reset(last[1])
+                del self._last_packed[name]
 
-    def _emit(self, name: str, data: bytes) -> Outgoing | None:
+    def _emit(self, name: str, data: bytes) -> Frame | None:
         if self.plan.silent(self.scenario_time):
             self.plan.count_silenced(name)
             return None
         self.sent[name] += 1
-        return Outgoing(self._tx_ids[name], data, name)
+        return Frame(self._tx_ids[name], data)
+
+    def name_of(self, arbitration_id: int) -> str:
+        """The name a frame of the rig's is counted under (``ENC_POS``, ``Axis1_Heartbeat``)."""
+        return self._names[arbitration_id]
 
     # ------------------------------------------------------------ reporting
 

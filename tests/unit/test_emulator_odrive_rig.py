@@ -21,13 +21,14 @@ from dadhil.errors import ConfigError
 from dadhil.protocol import odrive as od
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import TWO_PI
+from dadhil.protocol.frame import Frame
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode, OdriveCmd
 from dadhil.protocol.values import ControllerState
 from firmware_sim.__main__ import build_parser, main, resolve_drives
 from firmware_sim.emulator import Emulator
 from firmware_sim.plant import PeriodStepper, S, initial_state, plant_params
 from firmware_sim.profiles import check_profile
-from firmware_sim.rig import Outgoing, Rig
+from firmware_sim.rig import Rig
 from firmware_sim.summary import EmulatorSummary, RigCounts
 
 CODEC = Codec.load()
@@ -73,21 +74,21 @@ class Client:
         for node in NODES:
             self.send(node, OdriveCmd.SET_INPUT_TORQUE, nan)
 
-    def read(self, frames: list[Outgoing]) -> dict[tuple[str, int], Any]:
+    def read(self, frames: list[Frame]) -> dict[tuple[str, int], Any]:
         """Decoded frames keyed by (kind, node): ("ENC_POS", 0), ("Heartbeat", 1), ..."""
         out: dict[tuple[str, int], Any] = {}
         for f in frames:
-            if f.frame_id == ENC_POS:
+            if f.arbitration_id == ENC_POS:
                 self.enc.reset("ENC_POS")  # the tests skip periods: CRC and values only
-                out["ENC_POS", 0] = self.enc.unpack(f.frame_id, f.data)[1]
+                out["ENC_POS", 0] = self.enc.unpack(f.arbitration_id, f.data)[1]
                 continue
-            node, cmd = od.split_id(f.frame_id)
+            node, cmd = od.split_id(f.arbitration_id)
             if cmd == OdriveCmd.HEARTBEAT:
-                out["Heartbeat", node] = od.parse_heartbeat(f.data, f.frame_id)
+                out["Heartbeat", node] = od.parse_heartbeat(f.data, f.arbitration_id)
             elif cmd == OdriveCmd.GET_ENCODER_ESTIMATES:
-                out["Estimates", node] = od.parse_encoder_estimates(f.data, f.frame_id)
+                out["Estimates", node] = od.parse_encoder_estimates(f.data, f.arbitration_id)
             else:
-                raise AssertionError(f"unexpected frame 0x{f.frame_id:03X}")
+                raise AssertionError(f"unexpected frame 0x{f.arbitration_id:03X}")
         return out
 
 
@@ -267,13 +268,13 @@ def test_realtime_watchdog_is_dated_to_its_sub_step_when_the_client_falls_silent
     client.arm(1)
     client.arm(2)
     client.torques(0.1, 0.1)  # t = 0, then silence
-    frames: list[Outgoing] = []
+    frames: list[Frame] = []
     for k in range(1, 121):
         frames += rig.advance_to(k * rig.n_sub)
         frames += rig.boundary()
     (trip1, trip2) = (tr for tr in rig.axis_transitions if tr.cause == "watchdog")
     assert trip1.t == trip2.t == pytest.approx(0.050, abs=1e-9)
-    beats = [client.read([f])["Heartbeat", 1] for f in frames if f.frame_id == 0x021]
+    beats = [client.read([f])["Heartbeat", 1] for f in frames if f.arbitration_id == 0x021]
     assert [b.axis_state for b in beats] == [AxisState.IDLE]  # the one at t = 0.1
     assert beats[0].axis_error is AxisError.WATCHDOG_TIMER_EXPIRED
     assert rig.axes[0].output == 0.0
@@ -295,8 +296,8 @@ def test_frames_out_heartbeat_100_ms_and_encoder_estimates_10_ms_after_enc_pos()
     cyclic = (OdriveCmd.HEARTBEAT, OdriveCmd.GET_ENCODER_ESTIMATES)
     assert {od.frame_id(n, c) for n in NODES for c in cyclic} == {0x021, 0x029, 0x041, 0x049}
     for k, out, x in timeline:
-        assert out[0].frame_id == ENC_POS  # the loop's encoder first, then the axes
-        got = sorted(f.frame_id for f in out[1:])
+        assert out[0].arbitration_id == ENC_POS  # the loop's encoder first, then the axes
+        got = sorted(f.arbitration_id for f in out[1:])
         want = [0x029, 0x049] * (k % 10 == 0) + [0x021, 0x041] * (k % 100 == 0)
         assert got == sorted(want), k
         seen = client.read(out)
@@ -340,7 +341,7 @@ def test_a_motor_side_angle_source_gets_the_estimates_with_every_encoder_sample(
     frames = rig.boundary()
     for k in range(30):
         x = rig.x.copy()
-        ids = [f.frame_id for f in frames]
+        ids = [f.arbitration_id for f in frames]
         assert ids[:3] == [ENC_POS, est[1], est[0]], k
         assert ids.count(est[0]) == ids.count(est[1]) == 1  # none on the 10 ms grid too
         seen = client.read(frames)

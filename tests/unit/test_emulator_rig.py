@@ -12,9 +12,10 @@ from dadhil.config import FaultConfig, Scenario, load_scenario
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import quantize
 from dadhil.protocol.errors import CrcError
+from dadhil.protocol.frame import Frame
 from dadhil.protocol.values import DriveFault, DriveMode, DriveState, EncoderStatus
 from firmware_sim.plant import PeriodStepper, S, advance, initial_state, plant_params
-from firmware_sim.rig import Outgoing, Rig, load_torque
+from firmware_sim.rig import Rig, load_torque
 from firmware_sim.summary import Rejections, RigCounts, WatchdogTrips
 
 CODEC = Codec.load()
@@ -57,10 +58,10 @@ class Client:
         decode = self.decode.unpack
         return decode(self.cmd1.frame_id, d1)[1][0], decode(self.cmd2.frame_id, d2)[1][0]
 
-    def read(self, frames: list[Outgoing]) -> dict[str, tuple]:
+    def read(self, frames: list[Frame]) -> dict[str, tuple]:
         out = {}
         for f in frames:
-            name, values = self.rx.unpack(f.frame_id, f.data)
+            name, values = self.rx.unpack(f.arbitration_id, f.data)
             out[name] = values
         return out
 
@@ -139,7 +140,7 @@ def test_the_running_heartbeat_releases_the_brake():
     assert not np.array_equal(rig.x, x0)
 
 
-def arm(rig: Rig, client: Client, torque: float = 0.1) -> list[Outgoing]:
+def arm(rig: Rig, client: Client, torque: float = 0.1) -> list[Frame]:
     rig.boundary()
     client.pair(rig, torque, torque)
     return rig.step_period()
@@ -278,8 +279,8 @@ def test_sent_frame_faults_freeze_corrupt_and_delay():
         if j % 10 == 0:
             frames += rig.boundary()
         for f in frames:
-            by_time.append((rig.j, f.name, f.data))
-            if f.name == "ENC_POS":
+            by_time.append((rig.j, rig.name_of(f.arbitration_id), f.data))
+            if rig.name_of(f.arbitration_id) == "ENC_POS":
                 counters.append(f.data[6] & 15)
     assert counters[:12] == [0, 1, 2, 3, 4, 4, 4, 4, 5, 6, 7, 8]
     rx = CODEC.receiver("CTRL")
@@ -300,8 +301,8 @@ def test_encoder_velocity_estimate_and_saturation():
     for k in range(600):
         frames = rig.advance_to(10 * k) + rig.boundary()
         for f in frames:
-            if f.name == "ENC_POS":
-                _, vel, status = client.rx.unpack(f.frame_id, f.data)[1]
+            if rig.name_of(f.arbitration_id) == "ENC_POS":
+                _, vel, status = client.rx.unpack(f.arbitration_id, f.data)[1]
     true = rig.x[S.OMEGA]
     assert vel is not None and abs(true) > 1.0  # the unpowered inverted pendulum falls
     assert vel == pytest.approx(true, rel=0.05)
@@ -492,14 +493,14 @@ def test_frames_withdrawn_before_their_send_give_their_counters_back():
     rig = Rig(scenario(), CODEC, lockstep=False)
     counter = CODEC.counter_reader("ENC_POS")
     enc_id = CODEC.frame_id("ENC_POS")
-    first = [f for f in rig.boundary() if f.frame_id == enc_id]
+    first = [f for f in rig.boundary() if f.arbitration_id == enc_id]
     rig.advance_to(rig.n_sub)
     stale = rig.boundary()
-    (stale_enc,) = [f for f in stale if f.frame_id == enc_id]
+    (stale_enc,) = [f for f in stale if f.arbitration_id == enc_id]
     assert counter(stale_enc.data) == (counter(first[0].data) + 1) & 15
     rig.withdraw(stale)
     assert rig.sent["ENC_POS"] == 1
     rig.advance_to(5 * rig.n_sub)  # the periods the stall took
-    (fresh,) = [f for f in rig.boundary() if f.frame_id == enc_id]
+    (fresh,) = [f for f in rig.boundary() if f.arbitration_id == enc_id]
     assert counter(fresh.data) == counter(stale_enc.data)
     assert rig.sent["ENC_POS"] == 2

@@ -258,7 +258,7 @@ def _lockstep(
             msg = emu_bus.recv(0)
         if rig.pair_complete:
             for f in rig.step_period():
-                send(emu_bus, f.frame_id, f.data)
+                send(emu_bus, f.arbitration_id, f.data)
 
     # As the lockstep emulator starts: the controller's first frame (its INIT
     # heartbeat), then the frames of period 0.
@@ -269,7 +269,7 @@ def _lockstep(
         raise RuntimeError("the calibration's bus lost the controller's first frame")
     rig.receive(first.arbitration_id, first.data)
     for f in rig.boundary():
-        send(emu_bus, f.frame_id, f.data)
+        send(emu_bus, f.arbitration_id, f.data)
     n = max(1, round(seconds / period))
     emu = np.zeros((n, 2))
     ctl = np.zeros((n, 2))
