@@ -14,6 +14,7 @@ import can
 import pytest
 
 from dadhil.config import load_scenario
+from dadhil.node.events import Phase, PhaseChange, SupervisorOptions
 from dadhil.node.recorder import (
     CONTROLLER_TOPIC,
     EVENTS_TOPIC,
@@ -21,7 +22,7 @@ from dadhil.node.recorder import (
     RecorderError,
 )
 from dadhil.node.records import CycleLog
-from dadhil.node.supervisor import Phase, PhaseChange, Supervisor, SupervisorOptions
+from dadhil.node.supervisor import Supervisor
 
 SCENARIO = load_scenario("paper")
 

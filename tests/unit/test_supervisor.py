@@ -12,15 +12,9 @@ import numpy as np
 import pytest
 
 from dadhil.config import load_scenario
-from dadhil.node.supervisor import (
-    NO_READING,
-    NOTHING,
-    Output,
-    Phase,
-    SafeCause,
-    Supervisor,
-    SupervisorOptions,
-)
+from dadhil.node.events import NOTHING, Output, Phase, SafeCause, SupervisorOptions
+from dadhil.node.reading import NO_READING
+from dadhil.node.supervisor import Supervisor
 from dadhil.protocol import crc
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import quantize

@@ -14,14 +14,9 @@ import pytest
 from test_supervisor import COUNTS0, SCENARIO, Rig, T  # type: ignore[import-not-found]
 
 from dadhil.config import Scenario
-from dadhil.node.supervisor import (
-    NO_READING,
-    Output,
-    Phase,
-    SafeCause,
-    Supervisor,
-    SupervisorOptions,
-)
+from dadhil.node.events import Output, Phase, SafeCause, SupervisorOptions
+from dadhil.node.reading import NO_READING
+from dadhil.node.supervisor import Supervisor
 from dadhil.protocol import odrive
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import TWO_PI, quantize

@@ -41,7 +41,8 @@ import can
 import numpy as np
 
 from dadhil.config import Scenario, load_scenario
-from dadhil.node.supervisor import Phase, Supervisor, SupervisorOptions
+from dadhil.node.events import Phase, SupervisorOptions
+from dadhil.node.supervisor import Supervisor
 from dadhil.protocol.codec import Codec
 from firmware_sim.rig import Rig
 

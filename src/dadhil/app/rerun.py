@@ -51,8 +51,9 @@ from mcap.records import Attachment, Metadata
 from dadhil.bus.mcaplog import McapLogError, McapReader, open_log, scan
 from dadhil.config import DriveConfig, Scenario, load_scenario
 from dadhil.errors import DadhilError
+from dadhil.node.events import Phase, SupervisorOptions
 from dadhil.node.recorder import SUPERVISOR_METADATA
-from dadhil.node.supervisor import Phase, Supervisor, SupervisorOptions
+from dadhil.node.supervisor import Supervisor
 from dadhil.protocol import odrive
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.values import DriveMode

@@ -39,16 +39,11 @@ from dadhil.bus.timing import percentile
 from dadhil.config import Scenario
 from dadhil.control.metrics import scenario_metrics
 from dadhil.errors import DadhilError
+from dadhil.node.events import NOTHING, Output, Phase, SupervisorOptions
+from dadhil.node.reading import NO_READING
 from dadhil.node.recorder import LoopRecorder
 from dadhil.node.records import CycleLog, LoopSummary, LoopTiming, RecorderStats
-from dadhil.node.supervisor import (
-    NO_READING,
-    NOTHING,
-    Output,
-    Phase,
-    Supervisor,
-    SupervisorOptions,
-)
+from dadhil.node.supervisor import Supervisor
 from dadhil.node.telemetry import TELEMETRY_PERIOD_S, Telemetry
 from dadhil.protocol.encoder import counts_to_rad
 

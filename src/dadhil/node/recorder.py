@@ -73,7 +73,8 @@ from dadhil.protocol.encoder import counts_to_rad
 
 if TYPE_CHECKING:
     from dadhil.bus.mcaplog import McapWriter
-    from dadhil.node.supervisor import PhaseChange, Supervisor
+    from dadhil.node.events import PhaseChange
+    from dadhil.node.supervisor import Supervisor
 
 log = logging.getLogger("dadhil.node")
 
@@ -458,7 +459,7 @@ class _ChildWriter:
             self.frames += 1
 
     def _cycles(self) -> None:
-        from dadhil.node.supervisor import NO_READING
+        from dadhil.node.reading import NO_READING
 
         lg = self.lg
         end = int(lg.filled[0])
