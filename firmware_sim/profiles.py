@@ -71,13 +71,8 @@ def check_profile(
             raise ConfigError(f"--odrive-nodes: node {node} out of range 0..{od.MAX_NODE_ID}")
         if codec is None:
             continue
-        lo, hi = od.node_ids(node)
-        clash = codec.messages_between(lo, hi)
-        if clash:
-            raise ConfigError(
-                f"--odrive-nodes: node {node} uses IDs 0x{lo:03X}..0x{hi:03X}, which hold "
-                f"{', '.join(clash)} of the DBC"
-            )
+        if clash := codec.id_clash(*od.node_ids(node)):
+            raise ConfigError(f"--odrive-nodes: node {node}: its {clash}")
     for fault in faults:
         if fault.kind == "drive_fault":
             raise ConfigError(

@@ -333,6 +333,8 @@ def test_a_node_s_32_ids_and_the_dadhil_messages_among_them():
     assert clash(2) == (0x040, 0x05F, [])
     assert clash(8) == (0x100, 0x11F, ["DRV1_CMD", "DRV2_CMD"])
     assert clash(0) == (0x000, 0x01F, ["ESTOP"])
+    assert codec.id_clash(*od.node_ids(8)) == "IDs 0x100..0x11F hold DRV1_CMD, DRV2_CMD of the DBC"
+    assert codec.id_clash(*od.node_ids(1)) == ""
     with pytest.raises(ProtocolError):
         od.node_ids(od.MAX_NODE_ID + 1)
 

@@ -180,13 +180,8 @@ def check_profile(scenario: Scenario, codec: Codec) -> None:
     if scenario.drive.profile != "odrive":
         return
     for k, node in enumerate(odrive_nodes(scenario.drive), start=1):
-        lo, hi = odrive.node_ids(node)
-        clash = codec.messages_between(lo, hi)
-        if clash:
-            raise CheckError(
-                f"drive.odrive_node{k} = {node} of {scenario.source}: its IDs "
-                f"0x{lo:03X}..0x{hi:03X} hold {', '.join(clash)} of the DBC"
-            )
+        if clash := codec.id_clash(*odrive.node_ids(node)):
+            raise CheckError(f"drive.odrive_node{k} = {node} of {scenario.source}: its {clash}")
 
 
 _SENDER = {

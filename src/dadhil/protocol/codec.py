@@ -417,6 +417,14 @@ class Codec:
         """The DBC's messages whose ID is in ``first..last``, in the DBC's order."""
         return [name for name in self.messages if first <= self.frame_id(name) <= last]
 
+    def id_clash(self, first: int, last: int) -> str:
+        """Which of the DBC's messages take IDs ``first..last``, as a line's end
+        (``"IDs 0x100..0x11F hold DRV1_CMD, DRV2_CMD of the DBC"``); ``""``: none."""
+        clash = self.messages_between(first, last)
+        if not clash:
+            return ""
+        return f"IDs 0x{first:03X}..0x{last:03X} hold {', '.join(clash)} of the DBC"
+
     def cycle_time_s(self, name: str) -> float | None:
         """GenMsgCycleTime of a message in seconds; None for event messages."""
         return self.message(name).cycle_time_s
