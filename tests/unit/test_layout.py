@@ -10,6 +10,8 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = (ROOT / "src" / "dadhil", ROOT / "firmware_sim")
 MAX_LINES = 800
@@ -43,3 +45,43 @@ def test_no_private_name_is_imported_from_another_module() -> None:
                     if alias.name.startswith("_") and not alias.name.startswith("__")
                 ]
     assert found == []
+
+
+def test_no_import_circle_between_any_two_modules() -> None:
+    """No module reaches itself through its imports (the strongly connected components
+    of grimp's import graph, the one import-linter checks the contracts on, are single)."""
+    grimp = pytest.importorskip("grimp")  # import-linter's graph library (the dev extra)
+    graph = grimp.build_graph("dadhil", "firmware_sim")
+    edges = {m: graph.find_modules_directly_imported_by(m) for m in graph.modules}
+    assert sum(map(len, edges.values())) > 200, "or this test checks nothing"
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    circles: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in edges[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            part = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                part.append(w)
+                if w == v:
+                    break
+            if len(part) > 1:
+                circles.append(sorted(part))
+
+    for module in sorted(graph.modules):
+        if module not in index:
+            visit(module)
+    assert circles == []
