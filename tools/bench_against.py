@@ -62,7 +62,12 @@ def _check_tree(tree: Path) -> None:
     """The ``dadhil`` a script in ``tree`` imports is the one of ``tree``."""
     code = "import dadhil, firmware_sim; print(dadhil.__file__); print(firmware_sim.__file__)"
     out = subprocess.run(
-        [sys.executable, "-c", code], env=_env(tree), capture_output=True, text=True, check=True
+        [sys.executable, "-c", code],
+        env=_env(tree),
+        cwd=tree,  # python -c puts the working directory first on sys.path
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout.split()
     for path in out:
         if not Path(path).resolve().is_relative_to(tree.resolve()):
