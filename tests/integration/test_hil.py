@@ -275,7 +275,11 @@ def test_hil_ctrl_c_at_any_moment_cleans_up(tmp_path, after_s, rt):
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=rt.timeout(30))
     assert p.returncode in (1, 130, -signal.SIGINT)  # SAFE, or interrupted while starting
-    assert p.returncode == -signal.SIGINT or "SIGINT" in err or "interrupted" in err
+    # The signal was acted on, whenever it came: SAFE "stopped by SIGINT", dadhil's own
+    # "interrupted", or (a slow host: 0.2 s is still the interpreter's own start, its site
+    # import) CPython's fatal KeyboardInterrupt before any of dadhil ran.
+    acted = ("SIGINT" in err, "interrupted" in err, "KeyboardInterrupt" in err)
+    assert p.returncode == -signal.SIGINT or any(acted), err
     assert list((tmp_path / "tmp").iterdir()) == []
     time.sleep(0.2)
     assert _leftovers(str(tmp_path)) == []
