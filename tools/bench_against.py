@@ -12,6 +12,7 @@ since these machines differ by 5x from one day to the next.
 
     python tools/bench_against.py --rev 2e1dc39 --json out/bench_against.json
     python tools/bench_against.py --bench "bench_codec.py" --bench "bench_sim.py" --rounds 5
+    python tools/bench_against.py --bench bench_cycle.py --this-scripts   # a bench newer than --rev
 
 Limits: the two trees share this interpreter and its installed packages; a
 benchmark that does not exist in the base tree, or whose JSON keys differ there,
@@ -85,9 +86,10 @@ def host_factor(tree: Path) -> float:
     return float(json.loads(out)["host_factor"])
 
 
-def run_bench(tree: Path, bench: str, out: Path) -> dict[str, float]:
+def run_bench(tree: Path, bench: str, out: Path, scripts: Path | None = None) -> dict[str, float]:
+    """``bench``'s figures run on ``tree``'s code (the script from ``scripts``, else the tree's)."""
     script, *args = shlex.split(bench)
-    path = tree / "tools" / script
+    path = (scripts or tree) / "tools" / script
     if not path.exists():
         return {}
     cmd = [sys.executable, str(path), *args, "--json", str(out)]
@@ -106,6 +108,11 @@ def main(argv: list[str] | None = None) -> int:
         "--bench",
         action="append",
         help=f"a tools/ script and its options (repeatable; default: {DEFAULT_BENCHES})",
+    )
+    parser.add_argument(
+        "--this-scripts",
+        action="store_true",
+        help="run this tree's benchmark scripts on both trees' code (a bench the base lacks)",
     )
     parser.add_argument("--json", help="write every figure and ratio")
     args = parser.parse_args(argv)
@@ -127,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
             order = list(trees.items()) if r % 2 == 0 else list(reversed(trees.items()))
             for bench in benches:
                 for name, tree in order:
-                    figures = run_bench(tree, bench, work / f"{name}-{r}.json")
+                    scripts = ROOT if args.this_scripts else None
+                    figures = run_bench(tree, bench, work / f"{name}-{r}.json", scripts)
                     per = runs.setdefault(bench, {}).setdefault(name, {})
                     for key, value in figures.items():
                         per.setdefault(key, []).append(value)
