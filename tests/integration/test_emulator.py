@@ -10,6 +10,7 @@ is behaviour in wall time (a 50 ms watchdog, a 100 ms silence), whatever the rat
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import queue
 import shutil
@@ -61,7 +62,12 @@ class Client:
     frames: list[Frame] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        self.bus = can.Bus(interface="unixcan", channel=self.channel, base_dir=self.base)
+        # Reliable delivery (the sender waits while the emulator's queue is full): a
+        # command pair lost to a full queue would stall a lockstep exchange for good, and
+        # on a slow host the emulator still starting leaves its queue full of hellos.
+        self.bus = can.Bus(
+            interface="unixcan", channel=self.channel, base_dir=self.base, delivery="reliable"
+        )
         self.tx = {n: CODEC.encoder(n) for n in ("DRV1_CMD", "DRV2_CMD", "CTRL_HEARTBEAT", "ESTOP")}
         self.enc: queue.Queue[Frame] = queue.Queue()
         self.sent_at: dict[str, float] = {}
@@ -97,6 +103,13 @@ class Client:
     def send_raw(self, name: str, data: bytes) -> None:
         self.sent_at[name] = time.time()
         self.bus.send(can.Message(arbitration_id=ID[name], data=data, is_extended_id=False), 5.0)
+
+    def hello(self) -> None:
+        """A CTRL_HEARTBEAT INIT if the emulator has room for it (none while it starts)."""
+        data = self.tx["CTRL_HEARTBEAT"].pack(INIT)
+        msg = can.Message(arbitration_id=ID["CTRL_HEARTBEAT"], data=data, is_extended_id=False)
+        with contextlib.suppress(can.CanOperationError):
+            self.bus.send(msg, 0.05)
 
     def pair(self, t1: float, t2: float, mode: int = TORQUE) -> None:
         self.send("DRV1_CMD", t1, mode)
@@ -149,7 +162,7 @@ def run_lockstep(
         while client.enc.empty():
             assert time.monotonic() < give_up, "no ENC_POS from the emulator"
             assert emulator.proc.poll() is None, emulator.finish(None).stderr
-            client.send("CTRL_HEARTBEAT", INIT)
+            client.hello()
             time.sleep(0.02)
         for k in range(periods):
             frame = client.next_enc(wait_s)
@@ -322,7 +335,7 @@ def test_lockstep_waits_for_a_frame_it_receives_not_a_foreign_one(bus_dir):
         hello = time.time()
         while client.enc.empty():
             assert time.monotonic() < give_up, "no ENC_POS after the heartbeat"
-            client.send("CTRL_HEARTBEAT", INIT)
+            client.hello()
             time.sleep(0.02)
     finally:
         emulator.finish()

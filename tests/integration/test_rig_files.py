@@ -157,26 +157,29 @@ def test_dadhil_run_takes_the_slcan_rigs_bus_from_the_file(tmp_path: Path) -> No
     assert summary["scenario"] == "rig-slcan-odrive"
 
 
-def test_dadhil_check_listens_on_the_slcan_rigs_bus_from_the_file(tmp_path: Path) -> None:
+def test_dadhil_check_listens_on_the_slcan_rigs_bus_from_the_file(tmp_path: Path, rt) -> None:
     """``dadhil check --scenario rigs/slcan-odrive.toml -c PTY``: the preflight over
     python-can's slcan (interface and kwargs from the file) hears the encoder and both
-    ODrive axes of the emulator behind an emulated adapter."""
+    ODrive axes of the emulator behind an emulated adapter (at the rate this host holds,
+    listening as much longer as the host is slower)."""
+    listen_s = 2.0 * rt.scale
     base = tmp_path / "bus"
     base.mkdir(mode=0o700)
     env = {**os.environ, "DADHIL_UNIXCAN_DIR": str(base)}
     rig = str(ROOT / "rigs" / "slcan-odrive.toml")
     emu = subprocess.Popen(
         [PY, "-m", "firmware_sim", "-i", "unixcan", "-c", "chk", "--scenario", rig,
-         "--profile", "odrive", "--release", "running", "--log-level", "WARNING"],
+         "--profile", "odrive", "--release", "running", "--log-level", "WARNING",
+         *rt.rate_args],
         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     out = tmp_path / "check.json"
     try:
         with _slcan_adapter(env, "chk") as tty:
             res = subprocess.run(
-                [PY, "-m", "dadhil", "check", "--scenario", rig, "-c", tty, "--listen-s", "2",
-                 "--json", str(out)],
-                env=env, capture_output=True, text=True, timeout=180, check=False,
+                [PY, "-m", "dadhil", "check", "--scenario", rig, "-c", tty, "--listen-s",
+                 f"{listen_s:g}", "--json", str(out), *rt.rate_args],
+                env=env, capture_output=True, text=True, timeout=rt.timeout(180), check=False,
             )  # fmt: skip
     finally:
         emu.terminate()
@@ -185,8 +188,9 @@ def test_dadhil_check_listens_on_the_slcan_rigs_bus_from_the_file(tmp_path: Path
     report = json.loads(out.read_text())
     assert report["profile"] == "odrive" and report["scenario"] == "rig-slcan-odrive"
     items = {i["name"]: i for i in report["items"]}
-    assert items["ENC_POS"]["figures"]["count"] > 100, items["ENC_POS"]
-    for axis in ("DRV1", "DRV2"):  # both axes heard, IDLE, no error
-        assert items[f"{axis} Heartbeat"]["figures"]["count"] >= 10, items[f"{axis} Heartbeat"]
+    assert items["ENC_POS"]["figures"]["count"] > 50 * listen_s, items["ENC_POS"]
+    for axis in ("DRV1", "DRV2"):  # both axes heard (half the 10 Hz default), IDLE, no error
+        beats = items[f"{axis} Heartbeat"]
+        assert beats["figures"]["count"] >= 5 * listen_s, beats
         assert items[f"{axis} state"]["verdict"] == "PASS", items[f"{axis} state"]
     assert items["other controller"]["verdict"] == "PASS"
