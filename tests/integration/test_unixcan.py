@@ -650,6 +650,7 @@ STRESS_CHILD = textwrap.dedent(
     import can
 
     index, nprocs, count, base = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+    scale = float(sys.argv[5])  # the host's: a slow host gets longer to read and to wait
     # reliable: a sender waits for a reader thread that falls behind
     bus = can.Bus(interface="unixcan", channel="stress", base_dir=base, delivery="reliable")
     print("ready", flush=True)
@@ -659,7 +660,7 @@ STRESS_CHILD = textwrap.dedent(
 
     def reader():
         remaining = count * (nprocs - 1)
-        deadline = time.monotonic() + 55
+        deadline = time.monotonic() + 55 * scale
         while remaining and time.monotonic() < deadline:
             msg = bus.recv(timeout=1.0)
             if msg is None:
@@ -676,7 +677,7 @@ STRESS_CHILD = textwrap.dedent(
     for seq in range(count):
         msg = can.Message(arbitration_id=0x100 + index, is_extended_id=False,
                           data=struct.pack("<II", index, seq))
-        bus.send(msg, timeout=10.0)
+        bus.send(msg, timeout=10.0 * scale)
     thread.join()
     print(json.dumps({"index": index, "received": expected, "errors": errors[:10],
                       "seq_gaps": bus.stats.seq_gaps}), flush=True)
@@ -686,11 +687,14 @@ STRESS_CHILD = textwrap.dedent(
 )
 
 
-def test_three_processes_100k_frames_each_none_lost_in_order(base: Path) -> None:
-    nprocs, count = 3, 100_000
+def test_three_processes_100k_frames_each_none_lost_in_order(base: Path, rt) -> None:
+    """Three processes send to each other reliably: every frame arrives, in order. On a
+    slow host fewer frames (the three share its CPU: a quarter at twice the scale), still
+    thousands of times the receive queue's 11, and longer waits."""
+    nprocs, count = 3, int(100_000 / rt.scale**2)
     procs = [
         subprocess.Popen(
-            [PY, "-c", STRESS_CHILD, str(i), str(nprocs), str(count), str(base)],
+            [PY, "-c", STRESS_CHILD, str(i), str(nprocs), str(count), str(base), str(rt.scale)],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
@@ -702,7 +706,7 @@ def test_three_processes_100k_frames_each_none_lost_in_order(base: Path) -> None
         for proc in procs:
             proc.kill()
 
-    watchdog = threading.Timer(80, kill_all)
+    watchdog = threading.Timer(80 * rt.scale, kill_all)
     watchdog.start()
     try:
         for proc in procs:
@@ -729,7 +733,7 @@ def test_three_processes_100k_frames_each_none_lost_in_order(base: Path) -> None
         assert report["errors"] == []
         assert report["received"] == dict.fromkeys(others, count)
         assert report["seq_gaps"] == 0
-    assert elapsed < 60
+    assert elapsed < 60 * rt.scale
     assert sockets(base, "stress") == []
 
 
