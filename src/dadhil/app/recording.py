@@ -89,27 +89,27 @@ def host_port(text: str) -> tuple[str, int]:
 def git_revision() -> str:
     """The git revision of the dadhil checkout this runs from ('' when not a checkout)."""
     here = Path(__file__).resolve().parent
-    try:
-        out = subprocess.run(
-            ["git", "-C", str(here), "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=False,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return ""
-    if out.returncode != 0:
+
+    def git(*args: str) -> subprocess.CompletedProcess[str] | None:
+        try:  # a slow host's git may take its time: the recording never waits on it long
+            return subprocess.run(
+                ["git", "-C", str(here), *args],
+                capture_output=True,
+                text=True,
+                timeout=5,
+                check=False,
+            )
+        except (OSError, subprocess.SubprocessError):
+            return None
+
+    out = git("rev-parse", "HEAD")
+    if out is None or out.returncode != 0:
         return ""
     rev = out.stdout.strip()
-    dirty = subprocess.run(
-        ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-        capture_output=True,
-        text=True,
-        timeout=5,
-        check=False,
-    )
-    return rev + ("-dirty" if dirty.returncode == 0 and dirty.stdout.strip() else "")
+    dirty = git("status", "--porcelain", "--untracked-files=no")
+    if dirty is None or dirty.returncode != 0:
+        return f"{rev}-unknown"  # the revision, without knowing if the tree is clean
+    return rev + ("-dirty" if dirty.stdout.strip() else "")
 
 
 def run_metadata(scenario: Scenario, argv: Sequence[str], channel: object) -> dict[str, str]:
