@@ -78,6 +78,8 @@ def test_the_link_keeps_reports_and_asks_a_mode_once_then_again_until_reported()
     link.report(0, od.heartbeat(0, od.AxisState.CLOSED_LOOP_CONTROL))
     link.report(1, od.heartbeat(0, od.AxisState.IDLE))
     assert link.again() == [] and link.armed and not link.disarm_confirmed
+    assert link.disable_armed() == od.axis_request(1, False)  # drive 1 only: it is ARMED
+    assert link.requested == [DriveMode.DISABLE, DriveMode.DISABLE]
     assert link.seen == [True, True]
     link.report(0, od.heartbeat(0, od.AxisState.IDLE))
     assert link.disarm_confirmed and not link.armed
@@ -89,6 +91,8 @@ def test_the_link_keeps_reports_and_asks_a_mode_once_then_again_until_reported()
 def test_the_native_link_asks_nothing_apart_and_packs_the_mode_in_the_commands() -> None:
     link = DriveLink(NativeDrives(CODEC, CODEC.receiver("CTRL")))
     assert link.requests(DriveMode.TORQUE, DriveMode.TORQUE) == [] and link.again() == []
+    link.report(0, CODEC.encoder("DRV1_STATUS").pack(int(DriveState.ARMED), 0, 0.0, 0.0))
+    assert link.armed and link.disable_armed() == []  # the mode travels in the commands
     c1, c2 = link.commands(0.1, 0.0, DriveMode.TORQUE, DriveMode.DISABLE)
     rx = CODEC.receiver(None)
     assert rx.unpack(c1.arbitration_id, c1.data)[0] == "DRV1_CMD"

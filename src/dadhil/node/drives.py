@@ -170,8 +170,9 @@ class DriveLink:
     :meth:`report` reads a drive's report into :attr:`state` / :attr:`fault`
     (:attr:`seen` once it spoke); :meth:`commands` are the two commands of a
     cycle; :meth:`requests` ask a drive for a mode it was not asked last (with a
-    profile that asks modes apart), and :meth:`again` asks once more a drive
-    that does not report what it was asked (with each controller heartbeat).
+    profile that asks modes apart), :meth:`again` asks once more a drive that
+    does not report what it was asked (with each controller heartbeat), and
+    :meth:`disable_armed` one that still reports ARMED (with each disarm).
     """
 
     def __init__(self, profile: DriveProfile) -> None:
@@ -223,6 +224,16 @@ class DriveLink:
                 armed = self.state[index] is DriveState.ARMED
                 if want is not None and (want is DriveMode.TORQUE) != armed:
                     out += self.ask(index, want)
+        return out
+
+    def disable_armed(self) -> list[Frame]:
+        """Ask DISABLE again of each drive that still reports ARMED (a profile that asks
+        modes apart), whatever it was asked last."""
+        out: list[Frame] = []
+        if self.profile.asks_modes:
+            for index in (0, 1):
+                if self.state[index] is DriveState.ARMED:
+                    out += self.ask(index, DriveMode.DISABLE)
         return out
 
     @property

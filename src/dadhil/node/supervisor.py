@@ -169,7 +169,6 @@ class Supervisor:
         # reports and the arming look like on the bus; nothing else depends on it.
         self.profile = scenario.drive.profile
         self.drives = drives = DriveLink(drive_profile(scenario.drive, codec, self.rx))
-        self._asks_modes = drives.profile.asks_modes
         self._pack1, self._pack2 = drives.profile.pack
         self.cmd_ids = drives.profile.cmd_ids
         report_ids = drives.profile.report_ids
@@ -194,7 +193,6 @@ class Supervisor:
         self.phase = Phase.INIT
         self.safe: Safe | None = None
         self.done = False  # the run is over (STOPPED, or SAFE complete)
-        self.drive_state = self.drives.state  # the drives' last reports (the link's lists)
         self.estop_sent = False
         self.started_at: float | None = None
         self._rejects: deque[float] = deque()
@@ -329,7 +327,7 @@ class Supervisor:
         ):
             states = ", ".join(
                 f"DRV{i + 1} {s.name if self.drives.seen[i] else 'silent'}"
-                for i, s in enumerate(self.drive_state)
+                for i, s in enumerate(self.drives.state)
             )
             self._enter_safe(
                 t,
@@ -477,12 +475,12 @@ class Supervisor:
         if ph is Phase.INIT:
             self._commands(0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
             ready = (DriveState.IDLE, DriveState.ARMED)
-            s1, s2 = self.drive_state
+            s1, s2 = self.drives.state
             if s1 in ready and (not self.dual or s2 in ready):
                 self._set_phase(t, Phase.READY)
                 self._armed_k = 0
         elif ph is Phase.READY:
-            s1, s2 = self.drive_state
+            s1, s2 = self.drives.state
             armed = s1 is DriveState.ARMED and (not self.dual or s2 is DriveState.ARMED)
             if not armed:  # enable with zero torque; the ramp starts once both are ARMED
                 self._commands(0.0, 0.0, DriveMode.TORQUE, self._mode2)
@@ -574,8 +572,8 @@ class Supervisor:
     def _commands(self, tau1: float, tau2: float, mode1: DriveMode, mode2: DriveMode) -> None:
         self._p.commands = self.drives.commands(tau1, tau2, mode1, mode2)
         self._held = (tau1, tau2, mode1, mode2)
-        if self._asks_modes:  # after the commands (an ODrive axis arms on the next torque)
-            self._p.frames.extend(self.drives.requests(mode1, mode2))
+        # after the commands (an ODrive axis arms on the next torque)
+        self._p.frames.extend(self.drives.requests(mode1, mode2))
 
     def _hold(self) -> None:
         """The last commands again (fresh counters): a period without a control step."""
@@ -586,8 +584,7 @@ class Supervisor:
             Frame(self._hb.frame_id, self._hb.pack(int(HEARTBEAT_STATE[self.phase])))
         )
         self._last_hb = t
-        if self._asks_modes:  # a drive that does not report what it was asked
-            self._p.frames.extend(self.drives.again())
+        self._p.frames.extend(self.drives.again())  # who does not report what it was asked
 
     def _set_phase(self, t: float, phase: Phase) -> None:
         if phase is self.phase:
@@ -615,10 +612,7 @@ class Supervisor:
 
     def _disarm(self, t: float) -> None:
         self._commands(0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
-        if self._asks_modes:  # asked again with every disarm, not only the first
-            for index in (0, 1):
-                if self.drive_state[index] is DriveState.ARMED:
-                    self._p.frames.extend(self.drives.ask(index, DriveMode.DISABLE))
+        self._p.frames.extend(self.drives.disable_armed())  # with every disarm, not only the first
         self._p.frames.append(Frame(self._hb.frame_id, self._hb.pack(int(ControllerState.FAULT))))
         self._last_disarm = t
 
