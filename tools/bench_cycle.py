@@ -37,7 +37,7 @@ except ImportError:  # pragma: no cover
 
 def _id(frame: Any) -> int:
     """A frame's ID under either spelling (``arbitration_id`` now, ``frame_id`` before)."""
-    return int(getattr(frame, "arbitration_id", None) or frame.frame_id)
+    return int(frame.arbitration_id if hasattr(frame, "arbitration_id") else frame.frame_id)
 
 
 def time_cycles(cycles: int, slots: bool) -> list[float]:
