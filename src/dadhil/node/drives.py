@@ -88,10 +88,12 @@ class NativeDrives:
 
     def __init__(self, codec: Codec, rx: Receiver) -> None:
         self.cmd_ids = (codec.frame_id("DRV1_CMD"), codec.frame_id("DRV2_CMD"))
-        self.pack: tuple[Pack, Pack] = (
-            codec.encoder("DRV1_CMD", saturate=True).pack,
-            codec.encoder("DRV2_CMD", saturate=True).pack,
+        # the encoders' alive counters are handed to and from the cycle kernel
+        self.encoders = (
+            codec.encoder("DRV1_CMD", saturate=True),
+            codec.encoder("DRV2_CMD", saturate=True),
         )
+        self.pack: tuple[Pack, Pack] = (self.encoders[0].pack, self.encoders[1].pack)
         self.report_ids = (codec.frame_id("DRV1_STATUS"), codec.frame_id("DRV2_STATUS"))
         self.report_names = ("DRV1_STATUS", "DRV2_STATUS")
         self._unpack = (rx.unpacker("DRV1_STATUS"), rx.unpacker("DRV2_STATUS"))

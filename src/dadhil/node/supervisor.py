@@ -54,7 +54,7 @@ import logging
 import math
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dadhil.config import Scenario
 from dadhil.control.controller import Controller, build_controller
@@ -76,6 +76,9 @@ from dadhil.protocol.codec import Codec
 from dadhil.protocol.errors import FrameError
 from dadhil.protocol.frame import Frame
 from dadhil.protocol.values import ControllerState, DriveMode, DriveState, EstopReason, Node
+
+if TYPE_CHECKING:
+    from dadhil.node.kernel import CycleKernel
 
 log = logging.getLogger("dadhil.node")
 
@@ -128,10 +131,12 @@ class Supervisor:
         options: SupervisorOptions,
         controller: Controller | None = None,
         codec: Codec | None = None,
+        *,
+        use_kernel: bool = True,
     ) -> None:
         self.scenario = scenario
         self.options = options
-        codec = codec or Codec.load()
+        self.codec = codec = codec or Codec.load()
         self.controller = controller or build_controller(scenario)
         self.period = scenario.period_s
         self.dual = scenario.controller.drive == "dual"
@@ -209,6 +214,13 @@ class Supervisor:
         )
         self._held = (0.0, 0.0, DriveMode.DISABLE, DriveMode.DISABLE)
         self._p = _Pending()
+        # The common RUNNING cycle compiled (dadhil.node.kernel); this class stays the
+        # reference and runs every other event, from state the kernel hands back.
+        self.kernel: CycleKernel | None = None
+        if use_kernel:
+            from dadhil.node.kernel import build_kernel  # numba: imported when a node is built
+
+            self.kernel = build_kernel(self)
 
     # ------------------------------------------------------------------ events
 
@@ -228,6 +240,17 @@ class Supervisor:
         clock, seconds), None when the interface gives none worth trusting.
         """
         if frame_id == self._fast_id and self.phase is _RUNNING:
+            kernel = self.kernel
+            if kernel is not None:
+                if kernel.active:
+                    out = kernel.cycle(t, data, bus_time)
+                    if out is not None:
+                        return out
+                    kernel.release()
+                out = self._running_encoder(t, data, bus_time)
+                if self.phase is _RUNNING:
+                    kernel.acquire()
+                return out
             return self._running_encoder(t, data, bus_time)
         reader = self._readers.get(frame_id)
         if reader is not None:
@@ -363,6 +386,15 @@ class Supervisor:
         if self.phase in (Phase.INIT, Phase.READY) and first is not None:
             due = min(due, first + opt.arm_timeout_s + 1e-4)
         return due
+
+    def publish(self) -> None:
+        """Bring the Python objects up to date with the kernel's state (it keeps owning it).
+
+        For whoever reads the controller, the reading or the counts while a run goes
+        on (the loop's telemetry, tests); the supervisor's own decisions never need it.
+        """
+        if self.kernel is not None:
+            self.kernel.publish()
 
     @property
     def awaiting_encoder(self) -> bool:
@@ -570,6 +602,8 @@ class Supervisor:
     # ----------------------------------------------------------------- writing
 
     def _commands(self, tau1: float, tau2: float, mode1: DriveMode, mode2: DriveMode) -> None:
+        if self.kernel is not None:
+            self.kernel.release()  # the encoders' counters are the reference's again
         self._p.commands = self.drives.commands(tau1, tau2, mode1, mode2)
         self._held = (tau1, tau2, mode1, mode2)
         # after the commands (an ODrive axis arms on the next torque)
@@ -589,6 +623,8 @@ class Supervisor:
     def _set_phase(self, t: float, phase: Phase) -> None:
         if phase is self.phase:
             return
+        if self.kernel is not None:
+            self.kernel.release()
         log.info("phase %s -> %s", self.phase.value, phase.value)
         self._p.changes.append(PhaseChange(t, self.phase, phase))
         if self.phase is _RUNNING:

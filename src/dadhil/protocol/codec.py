@@ -211,6 +211,8 @@ class _RxEntry(NamedTuple):
     counts: Callable[[], tuple[int, ...]]
     reset: Callable[[], None]
     clear_counts: Callable[[], None]
+    get_state: Callable[[], tuple[Any, int]]
+    set_state: Callable[[Any, int], None]
     convert: Callable[[Values], Any]
 
 
@@ -259,9 +261,13 @@ class Receiver:
         self._dispatch: dict[int, tuple[str, Callable[[Any], Values]]] = {}
         self._convert: dict[str, Callable[[Values], Any]] = {}
         for spec in specs:
-            unpack, counts, reset, clear = generated.unpacker(spec.frame_id, max_counter_jump)
+            unpack, counts, reset, clear, get_state, set_state = generated.unpacker(
+                spec.frame_id, max_counter_jump
+            )
             convert = _make_converter(spec, CONTRACT.get(spec.name))
-            self._entries[spec.name] = _RxEntry(spec, unpack, counts, reset, clear, convert)
+            self._entries[spec.name] = _RxEntry(
+                spec, unpack, counts, reset, clear, get_state, set_state, convert
+            )
             self._dispatch[spec.frame_id] = (spec.name, unpack)
             self._convert[spec.name] = convert
         self._known_ids = dict(known_ids)
@@ -334,6 +340,22 @@ class Receiver:
         entries = self._entries.values() if message_name is None else [self._entry(message_name)]
         for entry in entries:
             entry.reset()
+
+    def e2e_state(self, message_name: str) -> tuple[int, int]:
+        """``(last accepted counter or -1, frames accepted)`` of one message's E2E state."""
+        last, accepted = self._entry(message_name).get_state()
+        return int(last), int(accepted)
+
+    def set_e2e_state(self, message_name: str, last: int, accepted: int) -> None:
+        """Put back what :meth:`e2e_state` gave, after someone checked frames for us.
+
+        The compiled cycle kernel (:mod:`dadhil.node.kernel`) checks the common
+        ENC_POS itself and hands the counter and the count back so.
+        """
+        entry = self._entry(message_name)
+        if entry.spec.per_source_e2e:
+            raise ProtocolError(f"{message_name}: one E2E state per Source, not one counter")
+        entry.set_state(last, accepted)
 
     def clear_stats(self) -> None:
         for entry in self._entries.values():

@@ -71,7 +71,7 @@ __all__ = [
     "module_source",
 ]
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 """Raised when the generated text changes meaning (the file name follows the text anyway)."""
 
 CACHE_ENV = "DADHIL_CODEC_CACHE"
@@ -87,8 +87,13 @@ Unpacker = tuple[
     Callable[[], tuple[int, ...]],
     Callable[[], None],
     Callable[[], None],
+    Callable[[], tuple[Any, int]],
+    Callable[[Any, int], None],
 ]
-"""``(unpack(data) -> values, counts(), reset(), clear_counts())`` of one receiver."""
+"""``(unpack(data) -> values, counts(), reset(), clear_counts(), get_state(), set_state(last,
+accepted))`` of one receiver: ``get_state`` gives the last accepted counter (-1: none; per
+source, a dict) and the accepted count, ``set_state`` puts them back (a compiled cycle kernel
+that checked frames on the receiver's behalf hands its state over so)."""
 
 
 # ---------------------------------------------------------------- source text (pure)
@@ -183,7 +188,7 @@ def _physical(sig: SignalSpec, raw: str) -> str:
     return f"{text} + {sig.offset!r}" if sig.offset else text
 
 
-def _raw_bounds(sig: SignalSpec) -> tuple[int, int]:
+def raw_bounds(sig: SignalSpec) -> tuple[int, int]:
     """The raw values whose physical value is inside the signal's DBC range."""
     a = (sig.minimum - sig.offset) / sig.scale
     b = (sig.maximum - sig.offset) / sig.scale
@@ -299,7 +304,7 @@ def _unpacker_source(
     for field_name in spec.fields:
         sig = spec.signals[field_name]
         raw = raw_of.get(field_name) or _raw_from_data(sig)
-        lo, hi = _raw_bounds(sig)
+        lo, hi = raw_bounds(sig)
         if lo > sig.raw_min or hi < sig.raw_max:
             var = f"q{len(range_checks) // 4}"
             range_checks += [
@@ -334,9 +339,20 @@ def _unpacker_source(
             "    lasts = {}  # last accepted counter by source",
         )
         reset_body = ["        lasts.clear()"]
+        state_set = [
+            "        nonlocal n_ok",
+            "        lasts.clear()",
+            "        lasts.update(value)",
+            "        n_ok = accepted",
+        ]
     else:
         store, state_init = "last = c", "    last = -1  # last accepted counter, -1: none yet"
         reset_body = ["        nonlocal last", "        last = -1"]
+        state_set = [
+            "        nonlocal last, n_ok",
+            "        last = value",
+            "        n_ok = accepted",
+        ]
     check += [
         "        if last >= 0:",
         "            d = (c - last) & 15",
@@ -380,7 +396,13 @@ def _unpacker_source(
         "        nonlocal n_ok, n_dlc, n_crc, n_stale, n_jump, n_value",
         "        n_ok = n_dlc = n_crc = n_stale = n_jump = n_value = 0",
         "",
-        "    return unpack, counts, reset, clear_counts",
+        "    def get_state():",
+        f"        return ({'dict(lasts)' if spec.per_source_e2e else 'last'}, n_ok)",
+        "",
+        "    def set_state(value, accepted):",
+        *state_set,
+        "",
+        "    return unpack, counts, reset, clear_counts, get_state, set_state",
     ]
 
 
@@ -414,7 +436,8 @@ def module_source(dbc: CheckedDbc) -> str:
         '"""Pack and unpack functions of one dadhil DBC (see dadhil.protocol.codegen).',
         "",
         "PACKERS[frame_id](out_of_range) -> (pack, get_counter, set_counter);",
-        "UNPACKERS[frame_id](max_jump) -> (unpack, counts, reset, clear_counts).",
+        "UNPACKERS[frame_id](max_jump) -> (unpack, counts, reset, clear_counts, get_state,",
+        "set_state).",
         '"""',
         "",
         "import struct",
