@@ -164,16 +164,25 @@ P_CMD = 60  # per command message: (min, max, scale, offset) of torque, then of 
     S_TAU2,
 ) = range(S_Z + 4, S_Z + 20)
 O_U, O_TAU1, O_TAU2, O_D, O_R, O_THETA, O_SPEED = range(S_TAU2 + 1, S_TAU2 + 8)
-N_F = O_SPEED + 1
+O_F32 = O_SPEED + 1  # scratch: two float32 (the ODrive's torques)
+N_F = O_F32 + 1
+
+
+_T = np.array(crc.TABLE, dtype=np.int64)  # a constant of the compiled code
 
 
 @numba.njit(cache=True)
-def _cycle(data: int, bus: float, F: Any, I: Any, T: Any, S32: Any) -> int:
+def _cycle(data: int, bus: float, B: Any) -> int:
     """One common RUNNING cycle (see the module docstring); 0: done, 1: not common.
 
     ``data``: the ENC_POS payload as a little-endian signed 64-bit int; ``bus``:
-    its bus time (NaN: none). Nothing is written unless the cycle is done.
+    its bus time (NaN: none); ``B``: the one buffer, floats ``F`` then ints ``I`` (one
+    array argument: each costs the dispatcher ~0.2 us). Nothing is written unless the
+    cycle is done.
     """
+    F = B[:N_F]
+    I = B[N_F:].view(np.int64)
+    T = _T
     # ---- read: E2E and the reading's counter and bus-time rules
     reg = I[I_ENC_REG]
     crc_at = I[I_ENC_CRC]
@@ -319,6 +328,7 @@ def _cycle(data: int, bus: float, F: Any, I: Any, T: Any, S32: Any) -> int:
     if I[I_ODRIVE]:
         if not (math.isfinite(tau1) and math.isfinite(tau2)):
             return 1
+        S32 = F[O_F32 : O_F32 + 1].view(np.float32)
         S32[0] = tau1
         S32[1] = tau2
         bits = S32.view(np.uint32)
@@ -468,10 +478,9 @@ class CycleKernel:
     def __init__(self, sup: Supervisor) -> None:
         self.sup = sup
         self.active = False
-        self.F = np.zeros(N_F)
-        self.I = np.zeros(N_I, dtype=np.int64)
-        self.T = np.array(crc.TABLE, dtype=np.int64)
-        self.S32 = np.zeros(2, dtype=np.float32)
+        self.B = np.zeros(N_F + N_I)
+        self.F = self.B[:N_F]
+        self.I = self.B[N_F:].view(np.int64)
         self._fn = _cycle
         self._law = 0 if hasattr(sup.controller, "z") else 1
         self._enc_rx_name = "ENC_POS"
@@ -684,10 +693,7 @@ class CycleKernel:
         if self._fn(
             int.from_bytes(data, "little", signed=True),
             _NAN if bus_time is None else bus_time,
-            self.F,
-            I,
-            self.T,
-            self.S32,
+            self.B,
         ):
             return None
         self.sup.reading.last_at = t
@@ -722,6 +728,6 @@ def build_kernel(sup: Supervisor) -> CycleKernel | None:
 
 def _warm_up(kernel: CycleKernel) -> None:
     """One call on a copy of the arrays: numba compiles or loads its cache now, not in a cycle."""
-    F, I = kernel.F.copy(), kernel.I.copy()
-    I[S_RXLAST] = -1  # not common: returns before it writes anything
-    _cycle(0, _NAN, F, I, kernel.T, kernel.S32)
+    B = kernel.B.copy()
+    B[N_F:].view(np.int64)[S_RXLAST] = -1  # not common: returns before it writes anything
+    _cycle(0, _NAN, B)
