@@ -89,7 +89,6 @@ import os
 import secrets
 import select
 import socket
-import stat
 import struct
 import threading
 import time
@@ -102,16 +101,19 @@ from can.bus import BusState, CanProtocol
 from can.typechecking import AutoDetectedConfig
 
 from dadhil.bus.busload import frame_bits
+from dadhil.bus.port import SKIP_LIMIT, BusFilter, Frame, wait_frame
 from dadhil.bus.unixchannel import (
     CHANNEL_RE,
     ENV_BASE_DIR,
+    SOCK_SUFFIX,
+    Peers,
     UnixCanInitializationError,
+    UnixCanOperationError,
     default_base_dir,
     make_dir,
     unlink_if_owner,
     validate_channel,
 )
-from dadhil.errors import BusError
 
 __all__ = [
     "DEFAULT_BUSY_POLL_US",
@@ -134,12 +136,8 @@ DELIVERY_MODES = ("drop", "reliable")
 
 Delivery = Literal["drop", "reliable"]
 
-_SOCK_SUFFIX = ".sock"
 _MAX_SUN_PATH = 107  # sizeof(sun_path) minus the terminating NUL
 _BUF_BYTES = 4 * 1024 * 1024  # capped by net.core.{w,r}mem_max
-# A directory mtime younger than this is not trusted to reveal later changes:
-# the kernel stamps files with a coarse clock (one scheduler tick).
-_SETTLE_NS = 50_000_000
 
 # SocketCAN constants (linux/can.h)
 _CAN_EFF_FLAG = 0x80000000
@@ -161,10 +159,6 @@ _CLASSIC_SIZE = _HEADER_SIZE + 16
 _FD_SIZE = _HEADER_SIZE + 72
 _ZEROS = bytes(64)
 _FD_PADDED = [can.util.dlc2len(can.util.len2dlc(length)) for length in range(65)]
-
-
-class UnixCanOperationError(can.CanOperationError, BusError):
-    """A frame could not be sent or received (timeout, closed bus, invalid frame)."""
 
 
 @dataclass(frozen=True)
@@ -281,14 +275,20 @@ class UnixCanBus(can.BusABC):
         make_dir(self.directory, private=True, parents=False)
 
         self._id = secrets.randbits(32)
-        self._name = f"{os.getpid()}-{self._id:08x}{_SOCK_SUFFIX}"
+        self._name = f"{os.getpid()}-{self._id:08x}{SOCK_SUFFIX}"
         self.path = os.path.join(self.directory, self._name)
         if len(os.fsencode(self.path)) + 5 > _MAX_SUN_PATH:  # + 5: the ".tmp" name bound first
             raise UnixCanInitializationError(
                 f"unixcan: socket path {self.path} is longer than {_MAX_SUN_PATH} bytes; "
                 f"use a shorter base directory (base_dir or ${ENV_BASE_DIR})"
             )
-        self._sock = self._open_socket()
+        self._peers = Peers(self.directory, self._name, name)
+        try:
+            self._sock = self._open_socket()
+        except BaseException:
+            self._peers.close()
+            raise
+        self._peers.announce()  # after the socket is in place: a sender that rescans finds it
         self._closed = False
         # A program that exits without shutdown() still removes its socket file.
         self._at_exit = functools.partial(unlink_if_owner, self.path, os.getpid())
@@ -297,10 +297,6 @@ class UnixCanBus(can.BusABC):
 
         self._send_lock = threading.Lock()
         self._seq = 0
-        self._peers: list[str] = []  # replaced, never changed in place: send iterates it
-        self._links_ignored = 0
-        self._dir_mtime_ns = -1
-        self._unsettled = True
         self._snd_timeout = -1.0  # SO_SNDTIMEO value last set
         self._last_seq: dict[int, int] = {}
         self._costs: dict[int, tuple[int, float]] = {}
@@ -360,11 +356,11 @@ class UnixCanBus(can.BusABC):
             elapsed_s=time.monotonic() - self._t0,
             seq_gaps=self._seq_gaps,
             malformed=self._malformed,
-            peers=len(self._peers),
+            peers=len(self._peers.paths),
             dropped=self._dropped,
             dropped_by_peer=dict(self._dropped_by_peer),
             frames_lost=self._frames_lost,
-            links_ignored=self._links_ignored,
+            links_ignored=self._peers.links_ignored,
         )
 
     def bus_load(self, elapsed_s: float | None = None) -> float:
@@ -393,58 +389,12 @@ class UnixCanBus(can.BusABC):
 
     # --- peers ------------------------------------------------------------
 
-    def _refresh_peers(self) -> None:
-        try:
-            st = os.lstat(self.directory)
-        except OSError as exc:
-            raise UnixCanOperationError(
-                f"unixcan: channel directory {self.directory} is gone: {exc.strerror}"
-            ) from exc
-        mtime = st.st_mtime_ns
-        if mtime == self._dir_mtime_ns and not self._unsettled:
-            return
-        if not stat.S_ISDIR(st.st_mode):
-            raise UnixCanOperationError(
-                f"unixcan: channel directory {self.directory} was replaced by something "
-                "that is not a directory"
-            )
-        names: list[str] = []
-        links = 0
-        with os.scandir(self.directory) as entries:
-            for e in entries:
-                if not e.name.endswith(_SOCK_SUFFIX) or e.name == self._name:
-                    continue
-                if e.is_symlink():  # sendto would follow it out of the directory
-                    links += 1
-                else:
-                    names.append(e.name)
-        if links > self._links_ignored:
-            log.warning(
-                "unixcan %s: ignoring %d symbolic link(s) named *%s in %s",
-                self.channel_name,
-                links,
-                _SOCK_SUFFIX,
-                self.directory,
-            )
-        self._links_ignored = links
-        self._peers = [os.path.join(self.directory, n) for n in sorted(names)]
-        self._dir_mtime_ns = mtime
-        self._unsettled = time.time_ns() - mtime < _SETTLE_NS
-
-    def _drop_peer(self, path: str, *, stale: bool) -> None:
-        self._peers = [p for p in self._peers if p != path]
-        if stale:
-            # The process that bound it is gone (the file appears bound, see _open_socket).
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(path)
-            log.info("unixcan %s: removed stale socket %s", self.channel_name, path)
-
     @property
     def peers(self) -> list[str]:
         """Socket paths of the other instances on the channel (rescanned now)."""
         with self._send_lock:
-            self._refresh_peers()
-            return list(self._peers)
+            self._peers.scan()
+            return list(self._peers.paths)
 
     # --- send -------------------------------------------------------------
 
@@ -501,43 +451,54 @@ class UnixCanBus(can.BusABC):
         most ``timeout`` seconds in total (``None``: no limit, ``0``: never), then
         raises :class:`UnixCanOperationError` naming the peers that missed the frame.
         """
-        self._check_open()
         timestamp = msg.timestamp if self.preserve_timestamps else time.time()
-        reliable = self._reliable
-        if reliable and timeout is not None:
-            deadline: float | None = time.monotonic() + max(timeout, 0.0)
-        else:
-            deadline = None
+        deadline = self._deadline(timeout)
         with self._send_lock:
-            self._refresh_peers()
-            self._seq = (self._seq + 1) & 0xFFFFFFFFFFFFFFFF
-            datagram, (bits, busy) = self._encode(msg, self._seq, timestamp)
-            sock = self._sock
-            missed: list[str] = []
-            targets = self._peers  # _drop_peer makes a new list: safe to iterate
-            if self.receive_own_messages:
-                targets = [*targets, self.path]
-            for path in targets:
-                try:
-                    sock.sendto(datagram, socket.MSG_DONTWAIT, path)
-                except BlockingIOError:
-                    if reliable:
-                        if self._send_blocking(datagram, path, deadline):
-                            continue
-                        missed.append(path)
-                    self._count_drop(path)
-                except OSError as exc:
-                    self._send_failed(path, exc)
-            self._frames_sent += 1
-            self._bits_sent += bits
-            self._busy_sent += busy
+            self._check_open()  # under the lock: shutdown() closes the peers under it
+            self._seq = seq = (self._seq + 1) & 0xFFFFFFFFFFFFFFFF
+            datagram, cost = self._encode(msg, seq, timestamp)
+            missed = self._deliver(datagram, cost, deadline)
         if missed:
-            who = ", ".join(os.path.basename(p) for p in missed)
-            raise UnixCanOperationError(
-                f"unixcan {self.channel_name}: frame not delivered to {who}: receive queue "
-                f"full for {timeout} s (a peer is not reading)",
-                error_code=errno.EAGAIN,
-            )
+            raise self._not_delivered(missed, timeout)
+
+    def _deadline(self, timeout: float | None) -> float | None:
+        if self._reliable and timeout is not None:
+            return time.monotonic() + max(timeout, 0.0)
+        return None
+
+    def _deliver(
+        self, datagram: bytes, cost: tuple[int, float], deadline: float | None
+    ) -> list[str]:
+        """Hand ``datagram`` to every peer (under the send lock); the peers that missed
+        it with ``delivery="reliable"``."""
+        sock = self._sock
+        missed: list[str] = []
+        targets = self._peers.targets()  # Peers.drop makes a new list: safe to iterate
+        if self.receive_own_messages:
+            targets = [*targets, self.path]
+        for path in targets:
+            try:
+                sock.sendto(datagram, socket.MSG_DONTWAIT, path)
+            except BlockingIOError:
+                if self._reliable:
+                    if self._send_blocking(datagram, path, deadline):
+                        continue
+                    missed.append(path)
+                self._count_drop(path)
+            except OSError as exc:
+                self._send_failed(path, exc)
+        self._frames_sent += 1
+        self._bits_sent += cost[0]
+        self._busy_sent += cost[1]
+        return missed
+
+    def _not_delivered(self, missed: list[str], timeout: float | None) -> UnixCanOperationError:
+        who = ", ".join(os.path.basename(p) for p in missed)
+        return UnixCanOperationError(
+            f"unixcan {self.channel_name}: frame not delivered to {who}: receive queue "
+            f"full for {timeout} s (a peer is not reading)",
+            error_code=errno.EAGAIN,
+        )
 
     def _send_blocking(self, datagram: bytes, path: str, deadline: float | None) -> bool:
         """Retry a send to a full receiver until ``deadline``; False if it timed out."""
@@ -587,9 +548,9 @@ class UnixCanBus(can.BusABC):
     def _send_failed(self, path: str, exc: OSError) -> None:
         """A send to one peer failed: drop a peer that is gone, raise anything else."""
         if isinstance(exc, ConnectionRefusedError):
-            self._drop_peer(path, stale=True)  # its process died: remove the stale socket
+            self._peers.drop(path, stale=True)  # its process died: remove the stale socket
         elif isinstance(exc, FileNotFoundError):
-            self._drop_peer(path, stale=False)  # it left
+            self._peers.drop(path, stale=False)  # it left
         else:
             raise UnixCanOperationError(
                 f"unixcan: send to {path} failed: {exc.strerror or exc}", error_code=exc.errno
@@ -662,7 +623,9 @@ class UnixCanBus(can.BusABC):
             f"unixcan: receive failed: {exc.strerror or exc}", error_code=exc.errno
         ) from exc
 
-    def _decode(self, datagram: bytes) -> can.Message | None:
+    def _accept(self, datagram: bytes) -> tuple[int, int, int, float, bool, bool] | None:
+        """Check and count one datagram: ``(can_id, length, flags, timestamp, is_fd, own)``,
+        or None for a malformed one (counted)."""
         size = len(datagram)
         if size == _CLASSIC_SIZE:
             is_fd = False
@@ -690,6 +653,13 @@ class UnixCanBus(can.BusABC):
             bits, busy = self._cost(can_id, length, flags, is_fd)
             self._bits_received += bits
             self._busy_received += busy
+        return can_id, length, flags, timestamp, is_fd, own
+
+    def _decode(self, datagram: bytes) -> can.Message | None:
+        accepted = self._accept(datagram)
+        if accepted is None:
+            return None
+        can_id, length, flags, timestamp, is_fd, own = accepted
         extended = bool(can_id & _CAN_EFF_FLAG)
         error = bool(can_id & _CAN_ERR_FLAG)
         remote = bool(can_id & _CAN_RTR_FLAG)
@@ -738,6 +708,10 @@ class UnixCanBus(can.BusABC):
 
     # --- python-can API ---------------------------------------------------
 
+    def frame_port(self) -> UnixCanPort:
+        """The bus's :class:`~dadhil.bus.port.FramePort` (:class:`UnixCanPort`)."""
+        return UnixCanPort(self)
+
     def _check_open(self) -> None:
         if self._closed:
             raise UnixCanOperationError("unixcan: the bus is shut down")
@@ -765,6 +739,10 @@ class UnixCanBus(can.BusABC):
         atexit.unregister(self._at_exit)
         with contextlib.suppress(FileNotFoundError):
             os.unlink(self.path)
+        with self._send_lock:
+            with contextlib.suppress(OSError):
+                self._peers.announce()
+            self._peers.close()
         with contextlib.suppress(OSError):
             self._sock.shutdown(socket.SHUT_RDWR)  # wakes a thread blocked in recv
         self._sock.close()
@@ -783,3 +761,82 @@ class UnixCanBus(can.BusABC):
         except OSError:
             return []
         return [{"interface": "unixcan", "channel": name} for name in names]
+
+
+_FRAME_HEAD = struct.Struct("=2sBBIQdIB3x8s")  # a classic frame's whole datagram
+
+
+class UnixCanPort:
+    """:class:`~dadhil.bus.port.FramePort` of a unixcan bus: the hot path without ``can.Message``.
+
+    The same socket, sequence numbers, statistics and peers as the bus's ``recv`` and
+    ``send`` (the two may be mixed); the bus's python-can filters apply
+    (:class:`~dadhil.bus.port.BusFilter`). A frame's timestamp is the sender's, as
+    ``recv`` gives it. ``busy_poll_us`` is ``recv``'s alone: the port spins only from
+    ``spin_from``. ``send_frame`` stamps the frame with ``time.time()`` (there is no
+    message timestamp to preserve) and follows the bus's ``delivery`` mode.
+    """
+
+    def __init__(self, bus: UnixCanBus) -> None:
+        self._bus = bus
+        self._recv = bus._sock.recv
+        self._fd = bus._sock.fileno()
+        self._filter = BusFilter(bus)
+        self._costs = [bus._cost(0, n, 0, False) for n in range(9)]
+
+    def recv_frame(self, timeout: float | None, spin_from: float | None = None) -> Frame | None:
+        """See :meth:`dadhil.bus.port.FramePort.recv_frame`."""
+        bus = self._bus
+        bus._check_open()
+        try:
+            frame = self._poll()
+            if frame is None and (timeout is None or timeout > 0):
+                frame = wait_frame(self._poll, self._fd, timeout, spin_from)
+        except OSError as exc:
+            bus._raise_recv_error(exc)
+        return frame
+
+    def _poll(self) -> Frame | None:
+        bus = self._bus
+        recv = self._recv
+        passes = self._filter.passes
+        for _ in range(SKIP_LIMIT):
+            try:
+                datagram = recv(_FD_SIZE + 1, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return None
+            if not datagram and bus._closed:  # shutdown() from another thread
+                raise UnixCanOperationError("unixcan: bus was shut down while receiving")
+            accepted = bus._accept(datagram)
+            if accepted is None:
+                continue
+            can_id, length, _, timestamp, _, _ = accepted
+            if can_id & (_CAN_RTR_FLAG | _CAN_ERR_FLAG):
+                continue
+            if can_id & _CAN_EFF_FLAG:
+                ident = can_id & (_CAN_EFF_FLAG | _CAN_EFF_MASK)
+            else:
+                ident = can_id & _CAN_SFF_MASK
+            if passes(ident):
+                return ident, datagram[_HEADER_SIZE + 8 : _HEADER_SIZE + 8 + length], timestamp
+        return None
+
+    def send_frame(self, arbitration_id: int, data: bytes, timeout: float | None = None) -> None:
+        """See :meth:`dadhil.bus.port.FramePort.send_frame`."""
+        n = len(data)
+        if not 0 <= arbitration_id <= _CAN_SFF_MASK:
+            raise UnixCanOperationError(f"unixcan: 11-bit ID out of range: {arbitration_id:#x}")
+        if n > 8:
+            raise UnixCanOperationError(f"unixcan: classic CAN payload of {n} bytes (max 8)")
+        bus = self._bus
+        timestamp = time.time()
+        deadline = bus._deadline(timeout)
+        with bus._send_lock:
+            bus._check_open()
+            bus._seq = seq = (bus._seq + 1) & 0xFFFFFFFFFFFFFFFF
+            datagram = _FRAME_HEAD.pack(
+                _MAGIC, _VERSION, 0, bus._id, seq, timestamp, arbitration_id, n, bytes(data)
+            )
+            missed = bus._deliver(datagram, self._costs[n], deadline)
+        if missed:
+            raise bus._not_delivered(missed, timeout)
