@@ -17,6 +17,7 @@ import can
 import pytest
 
 from dadhil.config import load_scenario
+from dadhil.node.kernel import S_K
 from dadhil.node.loop import ControlLoop, LoopOptions
 from dadhil.node.supervisor import Supervisor
 from dadhil.protocol.codec import Codec
@@ -45,7 +46,10 @@ class Listener(threading.Thread):
             self.commands.append((msg.timestamp, name, torque, DriveMode(mode)))
 
 
-def test_an_exception_in_the_update_step_still_disarms_the_drives(tmp_path):
+@pytest.mark.parametrize("path", ["reference", "kernel"])
+def test_an_exception_in_the_update_step_still_disarms_the_drives(tmp_path, path):
+    """The update step raises at 0.5 s: in the Python reference's controller step, or in
+    the compiled cycle kernel's call (which takes the common cycle when it runs)."""
     base = tmp_path / "bus"
     base.mkdir(mode=0o700)
     env = {**os.environ, "DADHIL_UNIXCAN_DIR": str(base)}
@@ -63,17 +67,30 @@ def test_an_exception_in_the_update_step_still_disarms_the_drives(tmp_path):
     bus = can.Bus(interface="unixcan", channel="shell", base_dir=str(base))
     try:
         options = LoopOptions.for_run(scenario, duration_s=2.0, encoder_timeout_ms=None)
-        sup = Supervisor(scenario, options.supervisor, codec=codec)
-        step = sup.controller.step
+        sup = Supervisor(scenario, options.supervisor, codec=codec, use_kernel=path == "kernel")
         failed_at: list[float] = []
+        if path == "kernel":
+            kernel = sup.kernel
+            assert kernel is not None
+            run = kernel.run
 
-        def update(t: float, counts: int | None) -> tuple[float, float]:
-            if t >= 0.5:
-                failed_at.append(t)
-                raise ZeroDivisionError("a bug in the update step")
-            return step(t, counts)
+            def cycle(t: float, data: bytes, bus_time: float | None) -> bool:
+                if kernel.I[S_K] >= 500:
+                    failed_at.append(t)
+                    raise ZeroDivisionError("a bug in the update step")
+                return run(t, data, bus_time)
 
-        sup.controller.step = update  # type: ignore[method-assign]
+            kernel.run = cycle  # type: ignore[method-assign]
+        else:
+            step = sup.controller.step
+
+            def update(t: float, counts: int | None) -> tuple[float, float]:
+                if t >= 0.5:
+                    failed_at.append(t)
+                    raise ZeroDivisionError("a bug in the update step")
+                return step(t, counts)
+
+            sup.controller.step = update  # type: ignore[method-assign]
         loop = ControlLoop(bus, scenario, options, supervisor=sup)
         summary = loop.run()
     finally:

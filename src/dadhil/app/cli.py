@@ -263,6 +263,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         rt_priority=args.rt_priority,
         cpu=args.cpu,
         encoder_may_skip=args.encoder_skips,
+        **({} if args.spin_us is None else {"spin_s": args.spin_us * 1e-6}),
     )
     from dadhil.node.supervisor import Supervisor
 
@@ -494,8 +495,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         p.add_argument(
             "--spin-us",
             type=number(0, 1e6, hi_open=True),
-            help="unixcan: spin this long in recv before sleeping (default 100; about the "
-            "period: a core busy, the lowest latency)",
+            help="busy-poll from this long before the next ENC_POS is due to this long after "
+            "it, blocking in the kernel otherwise (default 100; 0: never spin); on unixcan "
+            "also python-can recv's spin before it sleeps",
         )
         p.add_argument(
             "--profile",

@@ -489,6 +489,8 @@ class CycleKernel:
         self._encoders = getattr(sup.drives.profile, "encoders", None)
         self._parameters(codec_dbc)
         self.cycles = 0  # kernel cycles run (over all acquires)
+        self._reading = sup.reading
+        self._cmd_ids = sup.cmd_ids
 
     # ------------------------------------------------------------ parameters
 
@@ -685,22 +687,31 @@ class CycleKernel:
 
     # ------------------------------------------------------------------ cycle
 
-    def cycle(self, t: float, data: bytes | bytearray, bus_time: float | None) -> Output | None:
-        """The common cycle of this ENC_POS, or None (not common: nothing changed)."""
-        if len(data) != 8:
-            return None
-        I = self.I
-        if self._fn(
+    def run(self, t: float, data: bytes | bytearray, bus_time: float | None) -> bool:
+        """Run the common cycle of this ENC_POS; False: not common, nothing changed.
+
+        The outputs are in the buffer: ``I[O_K:O_CMD2 + 1]`` (k, counts, both command
+        payloads as little-endian signed ints), ``F[O_U:O_SPEED + 1]`` (the record's
+        floats in :class:`~dadhil.node.events.CycleRecord` order). The loop's hot path
+        reads them there; :meth:`cycle` makes the supervisor's :class:`Output` of them.
+        """
+        if len(data) != 8 or self._fn(
             int.from_bytes(data, "little", signed=True),
             _NAN if bus_time is None else bus_time,
             self.B,
         ):
-            return None
-        self.sup.reading.last_at = t
+            return False
+        self._reading.last_at = t
         self.cycles += 1
-        k, counts, c1, c2 = I[O_K : O_CMD2 + 1].tolist()
+        return True
+
+    def cycle(self, t: float, data: bytes | bytearray, bus_time: float | None) -> Output | None:
+        """The common cycle of this ENC_POS as an :class:`Output`, or None (not common)."""
+        if not self.run(t, data, bus_time):
+            return None
+        k, counts, c1, c2 = self.I[O_K : O_CMD2 + 1].tolist()
         u, tau1, tau2, d, r, theta, speed = self.F[O_U : O_SPEED + 1].tolist()
-        id1, id2 = self.sup.cmd_ids
+        id1, id2 = self._cmd_ids
         commands = (
             _new(Frame, (id1, c1.to_bytes(8, "little", signed=True))),
             _new(Frame, (id2, c2.to_bytes(8, "little", signed=True))),

@@ -34,12 +34,14 @@ from typing import Any, cast
 import can
 import numpy as np
 
+from dadhil.bus.port import FramePort, frame_port
 from dadhil.bus.shell import apply_realtime, install_stop_handlers
 from dadhil.bus.timing import percentile
 from dadhil.config import Scenario
 from dadhil.control.metrics import scenario_metrics
 from dadhil.errors import DadhilError
-from dadhil.node.events import NOTHING, Output, Phase, SupervisorOptions
+from dadhil.node.events import NOTHING, CycleRecord, Output, Phase, SupervisorOptions
+from dadhil.node.kernel import O_CMD2, O_K, O_SPEED, O_U, CycleKernel
 from dadhil.node.reading import NO_READING
 from dadhil.node.recorder import LoopRecorder
 from dadhil.node.records import CycleLog, LoopSummary, LoopTiming, RecorderStats
@@ -53,6 +55,7 @@ SAFE_SEND_TIMEOUT_S = 0.01
 LOCKSTEP_WALL_TIMEOUT_S = 120.0  # start and arm timeouts of a lockstep run (wall clock)
 BUS_TIME_TOLERANCE_S = 2.0  # a frame's bus timestamp this far from our wall clock is not used
 _SAFE = Phase.SAFE  # a module global: Phase.SAFE costs ~170 ns per read on Python 3.11
+SPIN_S = 100e-6
 
 
 @dataclass(frozen=True)
@@ -62,6 +65,9 @@ class LoopOptions:
     supervisor: SupervisorOptions
     rt_priority: int = 0  # SCHED_FIFO priority (0: off)
     cpu: int | None = None  # CPU affinity
+    # Busy-poll from this long before the next ENC_POS is due to this long after it;
+    # block in the kernel at every other moment (0: never spin).
+    spin_s: float = SPIN_S
 
     @classmethod
     def for_run(
@@ -74,6 +80,7 @@ class LoopOptions:
         cpu: int | None = None,
         start_timeout_s: float = 10.0,
         encoder_may_skip: bool = False,
+        spin_s: float = SPIN_S,
     ) -> LoopOptions:
         """Options of a command-line run: the scenario's duration unless one is given.
 
@@ -98,6 +105,7 @@ class LoopOptions:
             ),
             rt_priority=rt_priority,
             cpu=cpu,
+            spin_s=spin_s,
         )
 
 
@@ -136,9 +144,7 @@ class ControlLoop:
         self.peer_alive = peer_alive  # e.g. "the emulator process still runs"
         sup = self.supervisor
         self.log = CycleLog(math.ceil(options.supervisor.duration_s / sup.period) + 16)
-        self._m1, self._m2 = (
-            can.Message(arbitration_id=fid, is_extended_id=False, dlc=8) for fid in sup.cmd_ids
-        )
+        self.port: FramePort = frame_port(bus)  # frames without can.Message (dadhil.bus.port)
         self.telemetry = telemetry
         self._telemetry_cycles = max(1, round(TELEMETRY_PERIOD_S / sup.period))
         self._stop: str | None = None
@@ -218,12 +224,17 @@ class ControlLoop:
 
     def _serve_until_error(self) -> bool:
         sup = self.supervisor
-        bus = self.bus
+        recv = self.port.recv_frame
         emit = self._emit
         clock = time.perf_counter
         peer_alive = self.peer_alive
         offset = self._wall_offset
         recorder = self.recorder
+        kernel = sup.kernel
+        enc_id = sup.reading.enc_id
+        period = sup.period
+        spin = self.options.spin_s
+        expect = -math.inf  # when the next ENC_POS is due (shell clock)
         idle = False
         while True:
             now = clock()
@@ -240,43 +251,101 @@ class ControlLoop:
             wait = sup.deadline() - now
             if sup.awaiting_encoder:
                 wait = min(wait, 0.05)  # look after the peer meanwhile
-            msg = bus.recv(max(0.0, wait))
-            if msg is None:
-                idle = True
+            wait = max(0.0, wait)
+            if spin and now < expect + spin:  # spin only around the frame's moment
+                limit = min(wait, expect + spin - now)
+                frame = recv(limit, expect - spin)
+            else:
+                limit = wait
+                frame = recv(wait)
+            if frame is None:
+                idle = limit >= wait  # the whole wait passed with nothing queued
                 continue
             idle = False
             rx = clock()
-            ts = msg.timestamp
+            fid, data, ts = frame
             # A bus timestamp is evidence of bus time only if it is in our wall clock.
             bus_time = ts if abs(rx + offset - ts) < BUS_TIME_TOLERANCE_S else None
-            out = sup.on_frame(rx, msg.arbitration_id, msg.data, bus_time)
+            if fid == enc_id:
+                expect = rx + period
+                if kernel is not None and kernel.active and kernel.run(rx, data, bus_time):
+                    if recorder is not None:
+                        recorder.received_frame(fid, data, ts)
+                    self._emit_kernel(kernel, rx, ts)
+                    continue
+            out = sup.on_frame(rx, fid, data, bus_time)
             if recorder is not None:  # before what it caused: the file is in causal order
-                recorder.received(msg)
+                recorder.received_frame(fid, data, ts)
             if out is not NOTHING:
                 emit(out, rx, ts)
+
+    def _emit_kernel(self, kernel: CycleKernel, rx: float, bus_ts: float) -> None:
+        """The commands and the record of a cycle the kernel ran (its buffer holds them)."""
+        k, counts, c1, c2 = kernel.I[O_K : O_CMD2 + 1].tolist()
+        send = self.port.send_frame
+        recorder = self.recorder
+        id1, id2 = self.supervisor.cmd_ids
+        d1 = c1.to_bytes(8, "little", signed=True)
+        d2 = c2.to_bytes(8, "little", signed=True)
+        try:
+            before = time.time() if recorder is not None else 0.0
+            send(id1, d1)
+            wall = time.time()  # bounds when the cycle's commands were out (see _emit)
+            send(id2, d2)
+        except can.CanError as exc:
+            self._emit(self.supervisor.on_send_error(time.perf_counter(), exc))
+            return
+        if recorder is not None:
+            recorder.sent(before, id1, d1)
+            recorder.sent(wall, id2, d2)
+        sent = time.perf_counter()
+        lg = self.log
+        i = lg.n
+        if i < lg.capacity:
+            lg.sent[i] = sent
+            lg.done_wall[i] = time.time()
+            lg.rx[i] = rx
+            lg.sent_wall[i] = wall
+            lg.bus_ts[i] = bus_ts
+            lg.k[i] = k
+            lg.counts[i] = counts
+            (
+                lg.u[i],
+                lg.tau1[i],
+                lg.tau2[i],
+                lg.disturbance[i],
+                lg.r[i],
+                lg.theta_hat[i],
+                lg.speed[i],
+            ) = kernel.F[O_U : O_SPEED + 1].tolist()
+            lg.n = i + 1
+            lg.filled[0] = i + 1
+        if self.telemetry is not None and k % self._telemetry_cycles == 0:
+            self.supervisor.publish()
+            u, tau1, tau2, d, r, theta, speed = kernel.F[O_U : O_SPEED + 1].tolist()
+            cycle = CycleRecord(k, counts, u, tau1, tau2, d, r, theta, speed)
+            self._telemetry(Output(None, (), cycle, ()))
 
     def _emit(self, out: Output, rx: float = 0.0, bus_ts: float = 0.0) -> None:
         """Send what the supervisor returned: commands first, then the other frames."""
         sup = self.supervisor
         timeout = SAFE_SEND_TIMEOUT_S if sup.phase is _SAFE else None
-        send = self.bus.send
+        send = self.port.send_frame
         try:
             cmds = out.commands
             if cmds is not None:
-                m1, m2 = self._m1, self._m2
-                m1.data = bytearray(cmds[0].data)
-                m2.data = bytearray(cmds[1].data)
+                (id1, data1), (id2, data2) = cmds
                 recorder = self.recorder
                 # A recorded frame is stamped just before its send (the bus order).
                 before = time.time() if recorder is not None else 0.0
-                send(m1, timeout)
+                send(id1, data1, timeout)
                 # The instant before the second command bounds when the cycle's
                 # commands were out: a lockstep peer cannot answer before it.
                 wall = time.time()
-                send(m2, timeout)
+                send(id2, data2, timeout)
                 if recorder is not None:
-                    recorder.sent(before, m1.arbitration_id, cmds[0].data)
-                    recorder.sent(wall, m2.arbitration_id, cmds[1].data)
+                    recorder.sent(before, id1, data1)
+                    recorder.sent(wall, id2, data2)
                 cycle = out.cycle
                 if cycle is not None:
                     # The cycle's record, inline (this is the loop's hot path).
@@ -305,11 +374,8 @@ class ControlLoop:
                     if self.telemetry is not None and cycle.k % self._telemetry_cycles == 0:
                         self._telemetry(out)
             for frame in out.frames:
-                msg = can.Message(
-                    arbitration_id=frame.arbitration_id, is_extended_id=False, data=frame.data
-                )
                 before = time.time()
-                send(msg, timeout)
+                send(frame.arbitration_id, frame.data, timeout)
                 if self.recorder is not None:
                     self.recorder.sent(before, frame.arbitration_id, frame.data)
         except can.CanError as exc:
@@ -358,6 +424,7 @@ class ControlLoop:
 
     def _summarize(self, recording: RecorderStats | None) -> LoopSummary:
         sup = self.supervisor
+        sup.publish()  # the counts, should a run end with the kernel owning them
         sc = self.scenario
         lg = self.log
         n = lg.n

@@ -66,6 +66,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import can
 
+from dadhil.bus.port import EXTENDED
 from dadhil.bus.shell import die_with_parent
 from dadhil.errors import DadhilError
 from dadhil.node.records import CycleLog, RecorderStats
@@ -217,6 +218,26 @@ class LoopRecorder:
             flags,
             msg.dlc,
             bytes(msg.data[:8]),
+        )
+        self._head = h + 1
+        _HEAD.pack_into(self._ring, 0, h + 1)
+
+    def received_frame(self, frame_id: int, data: bytes, timestamp: float) -> None:
+        """A frame as a :class:`~dadhil.bus.port.FramePort` gives it (the loop's hot path)."""
+        h = self._head
+        flags = _RX
+        if frame_id & EXTENDED:
+            flags |= _EXT
+            frame_id &= ~EXTENDED
+        _SLOT.pack_into(
+            self._ring,
+            _RING_HEADER + (h % self.queue_size) * _SLOT.size,
+            h,
+            timestamp,
+            frame_id,
+            flags,
+            len(data),
+            data[:8],
         )
         self._head = h + 1
         _HEAD.pack_into(self._ring, 0, h + 1)
