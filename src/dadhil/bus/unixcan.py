@@ -8,9 +8,11 @@ VMs), this module lets processes of one user share a virtual CAN bus::
 
 How it works. Every bus instance binds one Unix datagram socket (AF_UNIX,
 SOCK_DGRAM) in the channel directory ``<base>/<channel>/`` and sends each frame
-with one ``sendto`` to every other socket found there (the list is cached and
-rescanned when the directory changes), so a frame reaches every instance on the
-channel, and itself only with ``receive_own_messages=True``. A datagram is a
+with one ``sendto`` to every other socket found there, so a frame reaches every
+instance on the channel, and itself only with ``receive_own_messages=True``. The
+list is cached: a join or leave bumps a counter file every instance has mapped,
+and a sender rescans when it changed (no system call per frame; a newcomer gets
+every frame sent after its join returned; :class:`~dadhil.bus.unixchannel.Peers`). A datagram is a
 24-byte header (magic ``b"uC"``, version, sender id, sequence number, float64
 timestamp) followed by a SocketCAN ``struct can_frame`` (16 bytes) or
 ``struct canfd_frame`` (72 bytes) in host byte order, the kind told by the
@@ -47,7 +49,10 @@ virtual machine: a frame that arrives within that window is seen at once. On a
 2-core VM a python-can round trip between two processes takes ~20-35 us at the
 median this way and ~80-130 us without polling (``tools/bench_transport.py``).
 The price is up to ``busy_poll_us`` of CPU time per wait that finds no frame;
-pass ``busy_poll_us=0`` where CPU matters more than latency.
+pass ``busy_poll_us=0`` where CPU matters more than latency. A node's hot path uses
+:meth:`UnixCanBus.frame_port` instead (:mod:`dadhil.bus.port`): no ``can.Message``,
+and a spin only from the instant the caller expects its frame (``spin_from``), not
+after every wake-up; ``busy_poll_us`` is ``recv``'s alone.
 
 Security. The base directory (``base_dir`` argument, else ``$DADHIL_UNIXCAN_DIR``,
 else ``$XDG_RUNTIME_DIR/dadhil-unixcan``, else ``/tmp/dadhil-unixcan-<uid>``)
@@ -787,7 +792,8 @@ class UnixCanPort:
     def recv_frame(self, timeout: float | None, spin_from: float | None = None) -> Frame | None:
         """See :meth:`dadhil.bus.port.FramePort.recv_frame`."""
         bus = self._bus
-        bus._check_open()
+        if bus._closed:
+            bus._check_open()
         try:
             frame = self._poll()
             if frame is None and (timeout is None or timeout > 0):
@@ -830,12 +836,21 @@ class UnixCanPort:
             raise UnixCanOperationError(f"unixcan: classic CAN payload of {n} bytes (max 8)")
         bus = self._bus
         timestamp = time.time()
-        deadline = bus._deadline(timeout)
+        deadline = bus._deadline(timeout) if bus._reliable else None
         with bus._send_lock:
-            bus._check_open()
+            if bus._closed:
+                bus._check_open()
             bus._seq = seq = (bus._seq + 1) & 0xFFFFFFFFFFFFFFFF
             datagram = _FRAME_HEAD.pack(
-                _MAGIC, _VERSION, 0, bus._id, seq, timestamp, arbitration_id, n, bytes(data)
+                _MAGIC,
+                _VERSION,
+                0,
+                bus._id,
+                seq,
+                timestamp,
+                arbitration_id,
+                n,
+                data if type(data) is bytes else bytes(data),
             )
             missed = bus._deliver(datagram, self._costs[n], deadline)
         if missed:
