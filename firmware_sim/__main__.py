@@ -8,8 +8,10 @@
 The bus and host options are the controller's, from :mod:`dadhil.bus.shell`:
 python-can's ``-i/--interface``, ``-c/--channel``, ``-b/--bitrate``,
 ``--bus-kwargs KEY=VALUE ...`` (left out, python-can's own configuration
-decides), ``--rt-priority N`` and ``--cpu N`` (applied in realtime timing
-only, with a warning where not permitted). ``--fault KIND:key=value,...``
+decides), ``--rt-priority N`` (default: SCHED_FIFO at a moderate priority with
+the memory locked, where permitted) and ``--cpu N``: applied in realtime timing
+only, with one warning line where not permitted (:mod:`dadhil.bus.realtime`),
+and the summary says what the process got. ``--fault KIND:key=value,...``
 takes the fields of a ``[[fault]]`` table and adds to the scenario's faults.
 ``--profile odrive`` makes the two drives ODrive axes speaking CAN Simple 0.6
 (nodes ``--odrive-nodes``, default 1,2; the encoder stays the DBC's ENC_POS),
@@ -44,7 +46,8 @@ from typing import Any
 
 import can
 
-from dadhil.bus.shell import apply_realtime, install_stop_handlers, open_bus
+from dadhil.bus.realtime import apply_realtime, current_scheduling
+from dadhil.bus.shell import install_stop_handlers, open_bus
 from dadhil.config import DriveConfig, Scenario, fault_help, load_scenario
 from dadhil.errors import ConfigError, DadhilError
 from dadhil.options import (
@@ -246,6 +249,7 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
     status = EXIT_OK
     wake_r = wake_w = -1
     restore = None
+    granted = None
     try:
         main_thread = threading.current_thread() is threading.main_thread()
         if main_thread:
@@ -270,8 +274,13 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
             restore = install_stop_handlers(emulator.stop)
             signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
         if scenario.emulator.timing == "realtime":
-            for warning in apply_realtime(args.rt_priority, args.cpu):
+            emulator.warm_up()  # numba's compile (or cache) before SCHED_FIFO, not under it
+            granted = apply_realtime(args.rt_priority, args.cpu)
+            for warning in granted.warnings:
                 log.warning("%s", warning)
+            emulator.scheduling = granted.scheduling
+        else:
+            emulator.scheduling = current_scheduling()
         log.info("on %s: %s", bus.channel_info, scenario.description or scenario.name)
         try:
             summary = emulator.run()
@@ -291,6 +300,8 @@ def main(argv: Sequence[str] | None = None, *, prog: str | None = None) -> int:
                 )
                 status = EXIT_USAGE
     finally:
+        if granted is not None:
+            granted.restore()  # a caller's process (dadhil emulate in a test) as it was
         if restore is not None:
             with contextlib.suppress(ValueError):
                 signal.set_wakeup_fd(-1)

@@ -40,6 +40,7 @@ from collections.abc import Callable
 
 import can
 
+from dadhil.bus.realtime import Scheduling
 from dadhil.bus.shell import lower_timer_slack
 from dadhil.bus.timing import summary_us
 from dadhil.config import Scenario
@@ -55,6 +56,11 @@ __all__ = ["Emulator"]
 log = logging.getLogger("firmware_sim")
 
 _MAX_LAG_SAMPLES = 1 << 24  # about 4.6 h of lags at 1 kHz
+MIN_SLEEP_SHARE = 0.1
+"""Under SCHED_FIFO each realtime period sleeps at least this share of the period:
+at most 90 % of a CPU, below the kernel's RT throttling (95 %) and, where that is
+off, leaving the host its share (docs/design.md §5.4). Only an overloaded period
+(or a spin near the period) ever waits for it."""
 
 
 class _FrameSource:
@@ -138,7 +144,10 @@ class Emulator:
     ``select()`` on the bus (timer slack lowered to 1 ns on Linux) until
     ``spin_s`` before the next deadline, then polls the bus in a busy loop and
     sends on time: the hybrid wait trades CPU (``spin_s / period``) for
-    jitter. A frame's arrival time is its bus timestamp when the interface
+    jitter. Under SCHED_FIFO (:attr:`scheduling`, set by the shell) a period
+    that would not sleep before its spin (overloaded) sleeps
+    :data:`MIN_SLEEP_SHARE` of a period first: every period blocks in the
+    kernel. A frame's arrival time is its bus timestamp when the interface
     gives a plausible one in the ``time.time()`` clock, else the moment the
     loop read it.
 
@@ -215,6 +224,7 @@ class Emulator:
         self.wall_s = 0.0
         self.cpu_s = 0.0
         self.stop_reason = ""
+        self.scheduling: Scheduling | None = None  # what the shell got from the host
 
     def stop(self, reason: str = "stopped") -> None:
         """Ask the loop to finish at the next opportunity (safe from a signal handler)."""
@@ -265,10 +275,14 @@ class Emulator:
 
     # ------------------------------------------------------------ runs
 
+    def warm_up(self) -> None:
+        """Compile or load numba's cache now (the shell: before it asks for SCHED_FIFO)."""
+        warm = self.rig.x.copy()
+        advance(warm, self.rig.p, 0.0, 0.0, 0.0, 1)
+
     def run(self) -> EmulatorSummary:
         """Run until the duration is reached or :meth:`stop` is called; return the summary."""
-        warm = self.rig.x.copy()
-        advance(warm, self.rig.p, 0.0, 0.0, 0.0, 1)  # compile or load numba's cache now
+        self.warm_up()
         self._flush_log()
         cpu0 = _cpu_seconds()
         wall0 = time.monotonic()
@@ -346,6 +360,8 @@ class Emulator:
         finish = min(60e-6, spin)
         lags = self.lags
         monotonic = time.monotonic
+        fifo = self.scheduling is not None and self.scheduling.realtime
+        min_sleep = MIN_SLEEP_SHARE * period if fifo else 0.0
         lower_timer_slack()
         gc.collect()
         gc.freeze()
@@ -385,6 +401,10 @@ class Emulator:
             deadline = t0 + k * period
             boundary_j = k * n_sub
             wake = deadline - spin
+            if wake - monotonic() < min_sleep:
+                # Overloaded: this period would only work and spin, and a FIFO loop
+                # that never blocks takes its CPU from the host. It sleeps first.
+                time.sleep(min_sleep)
             # Sleep phase: frames are handled as they come; delayed frames go out on time.
             while not self._stop:
                 now = monotonic()
@@ -453,6 +473,7 @@ class Emulator:
     def summary(self) -> EmulatorSummary:
         """The run so far: the rig's counts and the shell's timing."""
         realtime = None
+        periods = self.rig.j // self.rig.n_sub  # the periods of plant time run
         if self.timing == "realtime":
             realtime = RealtimeReport(
                 epoch_t0=self.epoch_t0,
@@ -476,6 +497,8 @@ class Emulator:
             cpu_fraction=self.cpu_s / self.wall_s if self.wall_s > 0 else None,
             realtime=realtime,
             profile=self.rig.profile,
+            cpu_per_period_us=self.cpu_s / periods * 1e6 if periods else None,
+            scheduling=self.scheduling,
         )
 
 

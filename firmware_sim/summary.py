@@ -32,6 +32,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any, NamedTuple, Self, TypeVar, get_type_hints
 
+from dadhil.bus.realtime import Scheduling
 from dadhil.protocol.odrive import AxisError, AxisState, ControlMode, InputMode
 from dadhil.protocol.values import DriveState, fault_names
 
@@ -94,6 +95,21 @@ def _str(value: Any, path: str) -> str:
     if not isinstance(value, str):
         raise _bad(path, "a string", value)
     return value
+
+
+def _bool(value: Any, path: str) -> bool:
+    if not isinstance(value, bool):
+        raise _bad(path, "true or false", value)
+    return value
+
+
+def _scheduling(value: Any, path: str) -> Scheduling | None:
+    if value is None:
+        return None
+    f = _Fields(value, path)
+    return Scheduling(
+        f("policy", _str), f("priority", _int), f("memory_locked", _bool), f("cpus", _ints)
+    )
 
 
 def _state(value: Any, path: str) -> DriveState:
@@ -478,8 +494,11 @@ class EmulatorSummary(_Part):
     encoder period and ``plant_step_s`` the plant's sub-step; ``rig``: the
     core's counts; ``send_errors``: failed sends by message; ``wall_s`` and
     ``cpu_s``: the run's wall and CPU time, ``cpu_fraction`` their ratio
-    (None without wall time); ``realtime``: None in lockstep; ``profile``:
-    what the drives speak, ``"dadhil"`` (the DBC) or ``"odrive"`` (CAN Simple).
+    (None without wall time), ``cpu_per_period_us`` the CPU time per period of
+    plant time run (None: none ran); ``realtime``: None in lockstep; ``profile``:
+    what the drives speak, ``"dadhil"`` (the DBC) or ``"odrive"`` (CAN Simple);
+    ``scheduling``: what the host granted the process
+    (:class:`~dadhil.bus.realtime.Scheduling`; None: not reported).
 
     :meth:`to_dict` is the JSON object of ``--json``: the rig's keys at the top
     level, ``realtime`` only when there is one, ``profile`` only when it is not
@@ -502,6 +521,15 @@ class EmulatorSummary(_Part):
         default=None, metadata=_part(RealtimeReport, optional=True, omit_default=True)
     )
     profile: str = field(default="dadhil", metadata=_json(omit_default=True, after="scenario"))
+    cpu_per_period_us: float | None = field(
+        default=None, metadata=_json(omit_default=True, after="cpu_fraction")
+    )
+    scheduling: Scheduling | None = field(
+        default=None,
+        metadata=_json(
+            write=lambda v: None if v is None else v.to_dict(), read=_scheduling, omit_default=True
+        ),
+    )
 
     @property
     def gap_crossings(self) -> int:
@@ -562,5 +590,11 @@ def format_summary(summary: EmulatorSummary) -> str:
             f"(> {rt.late_threshold_us:.0f} us), skipped periods {rt.skipped_periods}"
         )
     if summary.cpu_fraction is not None:
-        lines.append(f"  cpu: {summary.cpu_s:.3f} s ({100 * summary.cpu_fraction:.1f} %)")
+        per = summary.cpu_per_period_us
+        lines.append(
+            f"  cpu: {summary.cpu_s:.3f} s ({100 * summary.cpu_fraction:.1f} %)"
+            + ("" if per is None else f", {per:.0f} us per period")
+        )
+    if summary.scheduling is not None:
+        lines.append(f"  scheduling: {summary.scheduling.describe()}")
     return "\n".join(lines)

@@ -140,7 +140,7 @@ def run_once(args: argparse.Namespace, spin_us: float, period: float, codec: Cod
         "--json",
         str(summary_path),
     ]
-    if args.rt_priority:
+    if args.rt_priority is not None:
         cmd += ["--rt-priority", str(args.rt_priority)]
     if args.cpu is not None:
         cmd += ["--cpu", str(args.cpu)]
@@ -193,7 +193,9 @@ def main(argv: list[str] | None = None) -> int:
         "--spin-us", type=float, nargs="+", default=[150.0], help="hybrid-wait spin margins"
     )
     parser.add_argument("--client", action="store_true", help="answer ENC_POS with commands")
-    parser.add_argument("--rt-priority", type=int, default=0, help="the emulator's --rt-priority")
+    parser.add_argument(
+        "--rt-priority", type=int, help="the emulator's --rt-priority (default: the emulator's)"
+    )
     parser.add_argument("--cpu", type=int, help="the emulator's --cpu")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)

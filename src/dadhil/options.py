@@ -8,7 +8,7 @@
   python-can's spelling (``-i/-c/-b``, ``--bus-kwargs KEY=VALUE ...`` as
   ``python -m can.logger`` takes them);
 * :func:`add_host_arguments`: ``--rt-priority N`` and ``--cpu N``
-  (:func:`dadhil.bus.shell.apply_realtime` applies them).
+  (:func:`dadhil.bus.realtime.apply_realtime` applies them).
 
 Ground floor: the emulator's command line (``python -m firmware_sim``) uses them
 as ``dadhil``'s does.
@@ -28,6 +28,19 @@ from dadhil.errors import ConfigError
 EXIT_OK = 0
 EXIT_FAULT = 1  # a run that ended in SAFE (or a bus failure)
 EXIT_USAGE = 2  # bad input: one line on stderr
+
+DEFAULT_RT_PRIORITY = 45
+"""SCHED_FIFO priority of a node unless ``--rt-priority`` says otherwise.
+
+Moderate on purpose: above everything SCHED_OTHER (a test runner, a build, a
+browser), below the kernel threads the nodes depend on: PREEMPT_RT's threaded
+interrupt handlers run at FIFO 50 (the CAN controller's and the network's among
+them, which deliver our frames) and the migration and watchdog threads at 99; a
+node above the interrupt threads would delay its own frames. ksoftirqd and the
+kworkers stay SCHED_OTHER: a FIFO node starves them unless it sleeps in every
+period, which both nodes do (docs/design.md §5.4). 45 leaves room both ways for a
+rig's own threads (cyclictest's usual 80 for a measurement, a logger below).
+"""
 
 
 def number(
@@ -94,14 +107,17 @@ def add_bus_arguments(parser: argparse.ArgumentParser, *, required: bool = False
 
 
 def add_host_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--rt-priority N`` and ``--cpu N``."""
+    """``--rt-priority N`` (default None: SCHED_FIFO at the default priority where
+    permitted) and ``--cpu N``."""
     group = parser.add_argument_group("host")
     group.add_argument(
         "--rt-priority",
         type=number(0, 99, integer=True),
-        default=0,
+        default=None,
         metavar="N",
-        help="run with SCHED_FIFO priority N, 1-99 (needs the privilege; default 0: off)",
+        help=f"SCHED_FIFO priority 1-99, with the memory locked (default: {DEFAULT_RT_PRIORITY} "
+        "where the host permits it, else normal priority and one warning saying how to "
+        "permit it; 0: off)",
     )
     group.add_argument(
         "--cpu", type=number(0, 4095, integer=True), metavar="N", help="pin the process to CPU N"

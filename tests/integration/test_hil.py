@@ -15,6 +15,7 @@ from typing import Any
 import can
 import numpy as np
 import pytest
+from privileges import fifo_permitted, memory_lock_permitted, needs_fifo, unprivileged
 
 from dadhil.app.hil import HilOptions, run_hil
 from dadhil.app.sim import simulate
@@ -45,6 +46,16 @@ def test_lockstep_hil_matches_offline_simulation():
     assert metrics["rmse_rad"] == pytest.approx(sim.metrics["rmse_rad"], rel=0.02)
     assert metrics["recovery_time_s"] is not None
     assert res.summary.loop.phase == "STOPPED"
+    # The controller's CPU per RUNNING cycle, the emulator's per period (>0: or unmeasured).
+    loop, emulator = res.summary.loop, res.summary.emulator
+    assert loop.cpu_per_cycle_us is not None and 0 < loop.cpu_per_cycle_us < 1e5
+    assert emulator is not None and emulator.cpu_per_period_us is not None
+    assert emulator.cpu_per_period_us > 0
+    assert emulator.scheduling is not None and emulator.scheduling.policy == "SCHED_OTHER"
+    # In this process the loop ran as the host permits, and left it as it was.
+    assert loop.scheduling is not None
+    assert loop.scheduling.realtime == fifo_permitted()
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
 
 def _start_emulator(
@@ -327,3 +338,37 @@ def test_a_hil_killed_with_sigkill_is_cleaned_up_by_the_next_start(tmp_path, rt)
     assert link.is_symlink() and tmp_path.exists()
     time.sleep(0.2)
     assert _leftovers(str(tmp_path)) == []
+
+
+def _hil_json(tmp_path: Path, rt: Any, *extra: str, preexec: Any = None) -> tuple[str, dict]:
+    out = tmp_path / "hil.json"
+    done = subprocess.run(
+        [PY, "-m", "dadhil", "hil", "--duration", "1", "--quiet", "--json", str(out),
+         *rt.rate_args, *extra],
+        capture_output=True, text=True, timeout=rt.timeout(120), preexec_fn=preexec,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    return done.stderr, json.loads(out.read_text())
+
+
+@needs_fifo
+def test_hil_runs_both_nodes_fifo_by_default_and_says_so(tmp_path, rt):
+    err, summary = _hil_json(tmp_path, rt)
+    assert "warning" not in err
+    for node in (summary["scheduling"], summary["emulator"]["scheduling"]):
+        assert (node["policy"], node["priority"]) == ("SCHED_FIFO", 45)
+        assert node["memory_locked"] == memory_lock_permitted()
+    assert summary["cpu_per_cycle_us"] > 0 and summary["emulator"]["cpu_per_period_us"] > 0
+    _, off = _hil_json(tmp_path, rt, "--rt-priority", "0")
+    assert off["scheduling"]["policy"] == off["emulator"]["scheduling"]["policy"] == "SCHED_OTHER"
+
+
+def test_hil_where_fifo_is_refused_runs_on_with_one_warning(tmp_path, rt):
+    err, summary = _hil_json(tmp_path, rt, preexec=unprivileged)
+    warnings = [line for line in err.splitlines() if "warning" in line]
+    assert len(warnings) == 1, err
+    assert warnings[0].startswith("dadhil: warning: real-time settings (the default): SCHED_FIFO")
+    assert "ulimit -r 45" in warnings[0]
+    for node in (summary["scheduling"], summary["emulator"]["scheduling"]):
+        assert node["policy"] == "SCHED_OTHER" and not node["memory_locked"]
+    assert summary["phase"] == "STOPPED" and summary["cycles"] > 0

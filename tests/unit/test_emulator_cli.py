@@ -19,7 +19,7 @@ def test_parser_follows_python_can_bus_conventions():
     assert (args.interface, args.channel, args.bitrate) == ("socketcan", "vcan0", 500000)
     assert args.timing == "lockstep"
     assert args.scenario == "paper" and args.duration is None
-    assert (args.rt_priority, args.cpu, args.json, args.bus_kwargs) == (0, None, None, [])
+    assert (args.rt_priority, args.cpu, args.json, args.bus_kwargs) == (None, None, None, [])
     # The drive options left out are the scenario's (read at start).
     assert (args.profile, args.odrive_nodes, args.release) == (None, None, None)
     paper = load_scenario("paper")

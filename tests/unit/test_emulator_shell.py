@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -12,6 +13,7 @@ import threading
 import can
 import pytest
 
+from dadhil.bus.realtime import Scheduling
 from dadhil.config import load_scenario
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.values import DriveMode, DriveState
@@ -27,7 +29,7 @@ SUMMARY_KEYS = [
     "plant_time_s", "released_at_s", "sent", "received", "rejected", "rejected_by_reason",
     "ignored_frames", "watchdog_trips", "fault_trips", "drives", "faults_injected",
     "transitions", "backlash_half_gap_rad", "gap_crossings_per_mesh",
-    "send_errors", "wall_s", "cpu_s", "cpu_fraction",
+    "send_errors", "wall_s", "cpu_s", "cpu_fraction", "cpu_per_period_us",
 ]  # fmt: skip
 REALTIME_KEYS = [
     "epoch_t0", "lag", "late_sends", "late_threshold_us", "skipped_periods", "spin_us",
@@ -98,6 +100,8 @@ def test_emulator_runs_on_a_bus_without_fileno(timing):
         assert list(data["realtime"]["lag"]) == ["p50_us", "p99_us", "max_us", "mean_us"]
     assert EmulatorSummary.from_dict(json.loads(json.dumps(data))) == result
     assert EmulatorSummary.from_dict(data).to_dict() == data
+    periods = round(result.rig.plant_time_s / result.period_s)
+    assert result.cpu_per_period_us == pytest.approx(result.cpu_s / periods * 1e6)
 
 
 def test_summary_from_dict_names_the_bad_key():
@@ -120,6 +124,14 @@ def test_summary_from_dict_names_the_bad_key():
         EmulatorSummary.from_dict(data)
     with pytest.raises(ValueError, match="expected a JSON object"):
         EmulatorSummary.from_dict([])
+    # What the host granted: last, only when the shell said; back through JSON text.
+    granted = dataclasses.replace(summary, scheduling=Scheduling("SCHED_FIFO", 45, True, (0, 1)))
+    data = granted.to_dict()
+    assert list(data)[-1] == "scheduling" and "scheduling" not in summary.to_dict()
+    assert EmulatorSummary.from_dict(json.loads(json.dumps(data))) == granted
+    data["scheduling"]["memory_locked"] = "yes"
+    with pytest.raises(ValueError, match=r"scheduling\.memory_locked: expected true or false"):
+        EmulatorSummary.from_dict(data)
 
 
 def test_sigterm_stops_a_run_cleanly_and_the_old_handler_comes_back(tmp_path):

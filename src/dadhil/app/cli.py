@@ -37,6 +37,7 @@ from dadhil.app.recording import (
     open_recorder,
     record_options,
 )
+from dadhil.bus.realtime import Scheduling
 from dadhil.bus.shell import open_bus, remember_interrupts
 from dadhil.config import (
     ANGLE_SOURCES,
@@ -205,7 +206,26 @@ def _timing_table(summary: dict[str, Any]) -> Table:
     rejected = summary.get("rejected") or {}
     text = ", ".join(f"{k} {v}" for k, v in rejected.items() if v) or "0"
     table.add_row("rejected frames", text, "")
+    _host_rows(table, summary)
     return table
+
+
+def _host_rows(table: Table, summary: dict[str, Any]) -> None:
+    """What each node got from the host and its CPU per cycle (the emulator's: ``hil``)."""
+    emulator = summary.get("emulator") or {}
+    nodes = (
+        ("controller", summary, "cpu_per_cycle_us", "cycle"),
+        ("emulator", emulator, "cpu_per_period_us", "period"),
+    )
+    for node, part, key, per in nodes:
+        if part.get(key) is not None:
+            table.add_row(escape(f"{node} CPU per {per} [us]"), f"{part[key]:.0f}", "")
+        sched = part.get("scheduling")
+        if sched:
+            granted = Scheduling(
+                sched["policy"], sched["priority"], sched["memory_locked"], tuple(sched["cpus"])
+            )
+            table.add_row(f"{node} scheduling", escape(granted.describe()), "")
 
 
 def _print_loop_summary(title: str, summary: dict[str, Any]) -> None:
@@ -254,6 +274,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     scenario = _run_scenario(args)
     args = with_rig_bus(args, scenario.bus)
     _check_run_args(args)
+    _check_spin(args, scenario)
     _check_outputs(args)
     record = record_options(args)
     options = LoopOptions.for_run(
@@ -354,6 +375,22 @@ def _check_run_args(args: argparse.Namespace) -> None:
         raise DadhilError("--spin-us applies to -i unixcan only")
 
 
+FIFO_SPIN_SHARE = 0.5
+"""Under SCHED_FIFO the controller's ``--spin-us`` is at most this share of the period:
+the spin in ``recv`` then ends before the next encoder frame and the loop blocks in the
+kernel once per period (a FIFO loop that never blocks takes its CPU from the host)."""
+
+
+def _check_spin(args: argparse.Namespace, scenario: Scenario) -> None:
+    limit_us = FIFO_SPIN_SHARE * scenario.period_s * 1e6
+    if args.spin_us is not None and args.rt_priority != 0 and args.spin_us > limit_us:
+        raise DadhilError(
+            f"--spin-us {args.spin_us:g}: with SCHED_FIFO (the default) at most "
+            f"{FIFO_SPIN_SHARE:.0%} of the period ({limit_us:g} us), so that the loop sleeps "
+            "in every period; --rt-priority 0 to spin longer at normal priority"
+        )
+
+
 def cmd_hil(args: argparse.Namespace) -> int:
     from dadhil.app.hil import HilOptions, run_hil
     from dadhil.protocol.codec import Codec
@@ -367,6 +404,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
     if args.adapter and args.interface is not None:
         raise DadhilError("--adapter puts an emulated adapter on the private bus: not with -i/-c")
     scenario = _run_scenario(args)
+    _check_spin(args, scenario)
     # The whole fault plan, checked as the emulator will check it, before any process starts.
     codec = Codec.load()
     # The whole fault plan in the scenario the emulator reads (one way in, as TOML).
@@ -494,8 +532,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         p.add_argument(
             "--spin-us",
             type=number(0, 1e6, hi_open=True),
-            help="unixcan: spin this long in recv before sleeping (default 100; about the "
-            "period: a core busy, the lowest latency)",
+            help="unixcan: spin this long in recv before sleeping (default 100; at most half "
+            "the period under SCHED_FIFO; about the period with --rt-priority 0: a core busy, "
+            "the lowest latency)",
         )
         p.add_argument(
             "--profile",

@@ -11,6 +11,8 @@ overrides applied; the emulator gets it as a complete scenario file
 Clean-up is unconditional: the emulator is asked to stop (SIGTERM), killed if it
 does not within a few seconds, and dies with this process if this process is
 killed (``PR_SET_PDEATHSIG``); the bus directory and its socket files are removed.
+Both nodes run with the same real-time settings (``--rt-priority``, SCHED_FIFO by
+default where permitted); ``--cpu`` pins the controller only.
 """
 
 from __future__ import annotations
@@ -102,8 +104,8 @@ class HilOptions:
     bus_kwargs: dict[str, Any] = field(default_factory=dict)  # the controller's can.Bus
     monitor: bool = False  # a `dadhil monitor` process draws the live view
     monitor_stderr: int | None = None  # where it draws (None: this process's stderr)
-    rt_priority: int = 0
-    cpu: int | None = None
+    rt_priority: int | None = None  # both nodes' (None: SCHED_FIFO by default where permitted)
+    cpu: int | None = None  # the controller's
     emulator_args: tuple[str, ...] = ()
     encoder_timeout_ms: float | None = None
     record: RecordOptions = field(default_factory=RecordOptions)  # --record, --foxglove
@@ -346,6 +348,8 @@ def run_hil(opts: HilOptions, codec: Codec | None = None) -> HilResult:
             # from the file. The rig's brake waits for the controller's RUNNING
             # heartbeat with either profile (our fixture, not the drives' protocol).
             emulator_args = (*opts.emulator_args, "--release", "running")
+            if opts.rt_priority is not None:  # else the emulator's default: the same
+                emulator_args += ("--rt-priority", str(opts.rt_priority))
             child = stack.enter_context(
                 emulator_process(
                     scenario_file, interface, channel, opts.bitrate, env, work, emulator_args

@@ -2,21 +2,20 @@
 
 * :func:`open_bus`: any python-can bus, or one :class:`~dadhil.errors.BusError`
   naming the interface and channel;
-* :func:`apply_realtime`: ``--rt-priority N`` (SCHED_FIFO) and ``--cpu N``
-  (affinity), applied where permitted;
 * :func:`install_stop_handlers`: SIGINT and SIGTERM turned into one call, and
   :func:`remember_interrupts`: a Ctrl-C during the start is never lost;
 * :func:`die_with_parent`, :func:`lower_timer_slack`: the two ``prctl`` calls.
 
 No decisions of a node live here, and no command line (:mod:`dadhil.options` holds
 the options both nodes spell alike): only plumbing between a process and its host.
+The real-time settings (``--rt-priority``, ``--cpu``, the memory lock) are
+:mod:`dadhil.bus.realtime`'s.
 """
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
-import os
 import signal
 import threading
 from collections.abc import Callable
@@ -51,28 +50,6 @@ def open_bus(
             ) from None
         reason = " ".join(str(exc).split()) or type(exc).__name__
         raise BusError(f"cannot open CAN bus -i {interface} -c {channel}: {reason}") from None
-
-
-def apply_realtime(priority: int, cpu: int | None) -> list[str]:
-    """SCHED_FIFO at ``priority`` (0: leave the policy) and affinity to ``cpu`` (None: leave it).
-
-    Returns a warning for each part that was not permitted; the process runs on.
-    """
-    warnings: list[str] = []
-    if priority > 0:
-        try:
-            prio = min(priority, os.sched_get_priority_max(os.SCHED_FIFO))
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        except (OSError, AttributeError) as exc:
-            warnings.append(
-                f"--rt-priority {priority}: SCHED_FIFO not permitted ({exc}); normal priority"
-            )
-    if cpu is not None:
-        try:
-            os.sched_setaffinity(0, {cpu})
-        except (OSError, AttributeError) as exc:
-            warnings.append(f"--cpu {cpu}: CPU affinity not permitted ({exc})")
-    return warnings
 
 
 _interrupted: list[str] = []  # SIGINTs that came before a loop's handlers (remember_interrupts)

@@ -16,8 +16,10 @@ kernel's receive time on SocketCAN). Latency is measured from the moment
 handed to the bus. A cycle is *missed* when the next encoder frame was already
 on the bus (its bus timestamp) before the commands of the previous one went out.
 
-Limits: one bus, one controller, Linux (``--rt-priority`` and ``--cpu`` where
-permitted). A failed send enters SAFE; SAFE's own sends wait at most 10 ms.
+Limits: one bus, one controller, Linux (SCHED_FIFO by default and ``--cpu`` where
+permitted, :mod:`dadhil.bus.realtime`; the summary says what the run got, and the
+thread's CPU time per RUNNING cycle). A failed send enters SAFE; SAFE's own sends
+wait at most 10 ms.
 """
 
 from __future__ import annotations
@@ -34,7 +36,8 @@ from typing import Any, cast
 import can
 import numpy as np
 
-from dadhil.bus.shell import apply_realtime, install_stop_handlers
+from dadhil.bus.realtime import Scheduling, apply_realtime
+from dadhil.bus.shell import install_stop_handlers
 from dadhil.bus.timing import percentile
 from dadhil.config import Scenario
 from dadhil.control.metrics import scenario_metrics
@@ -60,7 +63,7 @@ class LoopOptions:
     """The supervisor's rules and the shell's host settings of one run."""
 
     supervisor: SupervisorOptions
-    rt_priority: int = 0  # SCHED_FIFO priority (0: off)
+    rt_priority: int | None = None  # SCHED_FIFO priority (None: the default; 0: off)
     cpu: int | None = None  # CPU affinity
 
     @classmethod
@@ -70,7 +73,7 @@ class LoopOptions:
         *,
         duration_s: float | None,
         encoder_timeout_ms: float | None,
-        rt_priority: int = 0,
+        rt_priority: int | None = None,
         cpu: int | None = None,
         start_timeout_s: float = 10.0,
         encoder_may_skip: bool = False,
@@ -145,6 +148,9 @@ class ControlLoop:
         self._wall_offset = time.time() - time.perf_counter()
         self.safe_wall: float | None = None
         self.summary: LoopSummary | None = None
+        self.scheduling: Scheduling | None = None  # what run_controller got from the host
+        # (thread CPU time, cycles logged) when RUNNING began and when it ended
+        self._running_cpu: list[tuple[float, int]] = []
 
     def request_stop(self, signal_name: str) -> None:
         """Ask for SAFE at the next wake-up (safe to call from a signal handler)."""
@@ -318,12 +324,31 @@ class ControlLoop:
             else:
                 self._emit(sup.on_send_error(time.perf_counter(), exc))
         if out.changes:
+            self._note_running(out)
             if self.safe_wall is None and any(c.new is Phase.SAFE for c in out.changes):
                 self.safe_wall = time.time()
             if self.recorder is not None:
                 self.recorder.changed(out.changes, None if sup.safe is None else sup.safe.detail)
             if self.telemetry is not None:
                 self._telemetry(out)
+
+    def _note_running(self, out: Output) -> None:
+        """The thread's CPU time where RUNNING begins and where it ends (the phase changes)."""
+        marks = self._running_cpu
+        for change in out.changes:
+            if (change.new is Phase.RUNNING and not marks) or (
+                change.old is Phase.RUNNING and len(marks) == 1
+            ):
+                marks.append((time.thread_time(), self.log.n))
+
+    def _cpu_per_cycle_us(self) -> float | None:
+        """The node's thread CPU over its RUNNING cycles, per cycle (None: none ran)."""
+        marks = self._running_cpu
+        if not marks:
+            return None
+        cpu0, n0 = marks[0]
+        cpu1, n1 = marks[1] if len(marks) > 1 else (time.thread_time(), self.log.n)
+        return (cpu1 - cpu0) / (n1 - n0) * 1e6 if n1 > n0 else None
 
     def _telemetry(self, out: Output) -> None:
         """A record for the monitor, after the cycle's commands (about 10 per second)."""
@@ -403,6 +428,8 @@ class ControlLoop:
             tracking_of=tracking_of,
             profile=sup.profile,
             bus=bus_description(self.bus),
+            scheduling=self.scheduling,
+            cpu_per_cycle_us=self._cpu_per_cycle_us(),
         )
 
     def _tracking(self, k: np.ndarray, counts: np.ndarray) -> dict[str, Any]:
@@ -480,13 +507,16 @@ def run_controller(
         telemetry=sender,
         recorder=recorder,
     )
-    for warning in apply_realtime(options.rt_priority, options.cpu):
+    granted = apply_realtime(options.rt_priority, options.cpu)
+    for warning in granted.warnings:
         print(f"dadhil: warning: {warning}", file=sys.stderr)
+    loop.scheduling = granted.scheduling
     restore = install_stop_handlers(loop.request_stop)
     try:
         loop.run()
         return loop
     finally:
         restore()
+        granted.restore()  # the caller's process as it was (a test runs many loops)
         if sender is not None:
             sender.close()

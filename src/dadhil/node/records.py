@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from dadhil.bus.realtime import Scheduling
+
 _CYCLE_FLOATS = (
     *("rx", "sent", "sent_wall", "done_wall", "bus_ts"),
     *("u", "tau1", "tau2", "disturbance", "r", "theta_hat", "speed"),
@@ -127,10 +129,14 @@ class LoopSummary:
     tracking_of: str = "ENC_POS"
     profile: str = "dadhil"  # [drive] profile: the drives' protocol (dadhil, odrive)
     bus: str = ""  # python-can's channel_info of the bus the controller ran on
+    scheduling: Scheduling | None = None  # what the host granted the loop (None: not asked)
+    # The loop thread's CPU time over its RUNNING cycles, per cycle (None: none ran).
+    cpu_per_cycle_us: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        skip = ("metrics", "timing", "recording")
+        skip = ("metrics", "timing", "recording", "scheduling")
         out = {k: v for k, v in asdict(self).items() if k not in skip}
+        out["scheduling"] = None if self.scheduling is None else self.scheduling.to_dict()
         out.update(self.metrics)
         if self.timing is not None:
             out.update(asdict(self.timing))
