@@ -110,6 +110,7 @@ class HilOptions:
     encoder_timeout_ms: float | None = None
     record: RecordOptions = field(default_factory=RecordOptions)  # --record, --foxglove
     adapter: str | None = None  # "slcan": the controller behind an emulated USB-CAN adapter
+    spin_us: float | None = None  # the controller's busy-poll around each ENC_POS (None: 100)
 
 
 @contextlib.contextmanager
@@ -309,6 +310,7 @@ def run_hil(opts: HilOptions, codec: Codec | None = None) -> HilResult:
         # It skips periods when the host stalls it, and on unixcan its frames carry its
         # send times; python-can's slcan stamps them when it reads them (no slots).
         encoder_may_skip=opts.adapter is None,
+        **({} if opts.spin_us is None else {"spin_s": opts.spin_us * 1e-6}),
     )
     remove_stale_workdirs()
     work = Path(tempfile.mkdtemp(prefix=f"dadhil-hil-{os.getpid()}-"))  # 0700
