@@ -16,6 +16,10 @@ What it is for
       (heartbeats, INIT then READY arming, RUNNING releases the emulator's
       brake), and measure the drive signs, the backlash gap and the preload.
 
+    ``--host`` checks this computer instead, on no bus (:mod:`dadhil.app.check_host`):
+    wake-up latency with a run's real-time settings, the nodes' CPU per cycle,
+    the loop rates held with margin and what to change.
+
 Drive profiles (``--profile``, default the scenario's ``[drive] profile``; docs/design.md §4.7)
     ``dadhil``: the drives are DRV1 / DRV2 of the DBC (DRVn_CMD, DRVn_STATUS,
     E2E). ``odrive``: two ODrive axes speaking CAN Simple 0.6 at
@@ -140,16 +144,23 @@ from dadhil.app.check_passive import (
 from dadhil.app.cmdline import command_main, with_rig_bus
 from dadhil.app.verdict import Verdict, overall, render, to_json
 from dadhil.bus.shell import open_bus
-from dadhil.config import load_scenario
+from dadhil.config import Scenario, load_scenario
 from dadhil.errors import ConfigError
 from dadhil.options import EXIT_FAULT, EXIT_OK, add_bus_arguments, bus_kwargs, number
 from dadhil.protocol.codec import Codec
 
 log = logging.getLogger("dadhil.check")
 
+HOST_SECONDS = 3.0
+"""``--host``'s wake-up test, seconds, unless ``--seconds`` says otherwise."""
+
 
 def cmd_check(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario).with_rate_option(args.rate)
+    if args.host:
+        return _check_host(args, scenario)
+    if args.seconds is not None:
+        raise CheckError("--seconds goes with --host")
     if args.profile is not None:
         scenario = scenario.with_drive(profile=args.profile)
     limits = None
@@ -204,6 +215,27 @@ def cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK if verdict is Verdict.PASS else EXIT_FAULT
 
 
+def _check_host(args: argparse.Namespace, scenario: Scenario) -> int:
+    from dadhil.app.check_host import run_host_check
+
+    given = [
+        option
+        for option, value in (
+            ("--jog", args.jog),
+            ("--torque-limit", args.torque_limit),
+            ("--envelope-rad", args.envelope_rad),
+            ("-i", args.interface),
+            ("-c", args.channel),
+        )
+        if value not in (None, False)
+    ]
+    if given:
+        raise CheckError(f"--host checks this computer, on no bus: not with {', '.join(given)}")
+    if args.seconds is None:
+        args = argparse.Namespace(**{**vars(args), "seconds": HOST_SECONDS})
+    return run_host_check(args, scenario)
+
+
 def add_check_command(subparsers: argparse._SubParsersAction) -> None:
     """``dadhil check``: the preflight before the first closed-loop run on a rig."""
     p = subparsers.add_parser(
@@ -238,6 +270,20 @@ def add_check_command(subparsers: argparse._SubParsersAction) -> None:
         help="passive listen time (default 2)",
     )
     p.add_argument("--json", type=Path, metavar="OUT.json", help="write every figure here")
+    host = p.add_argument_group("host (this computer, no bus)")
+    host.add_argument(
+        "--host",
+        action="store_true",
+        help="measure this computer as cyclictest would (wake-up latency with a run's "
+        "real-time settings, the nodes' CPU per cycle) and say which loop rates it holds "
+        "and what to change; exit 1 when --rate is not held",
+    )
+    host.add_argument(
+        "--seconds",
+        type=number(0, 600, lo_open=True),
+        metavar="S",
+        help=f"--host: how long the wake-ups are measured (default {HOST_SECONDS:g})",
+    )
     jog = p.add_argument_group("jog (sends commands: the rig moves)")
     jog.add_argument(
         "--jog", action="store_true", help="act as the controller: signs, backlash gap, preload"

@@ -146,23 +146,34 @@ def choose_rate(
         raise ValueError("no rates to choose from")
     reasons: list[str] = []
     for rate in rates:
-        period_us = 1e6 / rate
-        why = []
-        for name, cost in (("emulator", emulator), ("controller", controller)):
-            if cost.p50_us > CYCLE_SHARE * period_us:
-                why.append(
-                    f"{name} cycle p50 {cost.p50_us:.0f} us > {CYCLE_SHARE:.0%} of "
-                    f"{period_us:.0f} us"
-                )
-            elif cost.p99_us + wake_p99_us > PEAK_SHARE * period_us:
-                why.append(
-                    f"{name} cycle p99 {cost.p99_us:.0f} us + wake-up p99 {wake_p99_us:.0f} us "
-                    f"> {PEAK_SHARE:.0%} of {period_us:.0f} us"
-                )
+        why = rate_reasons(emulator, controller, wake_p99_us, rate)
         if not why:
             return RateChoice(rate, True, tuple(reasons))
         reasons.append(f"{rate:g} Hz: " + ", ".join(why))
     return RateChoice(rates[-1], False, tuple(reasons))
+
+
+def rate_reasons(
+    emulator: CycleCost, controller: CycleCost, wake_p99_us: float, rate_hz: float
+) -> tuple[str, ...]:
+    """Why the nodes do not hold ``rate_hz`` with margin, one reason per node (empty: held).
+
+    The rule of :func:`choose_rate`: ``p50 <= CYCLE_SHARE T`` and ``p99 + wake_p99 <=
+    PEAK_SHARE T`` for both nodes.
+    """
+    period_us = 1e6 / rate_hz
+    why = []
+    for name, cost in (("emulator", emulator), ("controller", controller)):
+        if cost.p50_us > CYCLE_SHARE * period_us:
+            why.append(
+                f"{name} cycle p50 {cost.p50_us:.0f} us > {CYCLE_SHARE:.0%} of {period_us:.0f} us"
+            )
+        elif cost.p99_us + wake_p99_us > PEAK_SHARE * period_us:
+            why.append(
+                f"{name} cycle p99 {cost.p99_us:.0f} us + wake-up p99 {wake_p99_us:.0f} us "
+                f"> {PEAK_SHARE:.0%} of {period_us:.0f} us"
+            )
+    return tuple(why)
 
 
 _LOOP = compile(f"s = 0\nfor i in range({LOOP_N}):\n    s += i\n", "<host loop>", "exec")
