@@ -101,9 +101,12 @@ class NativeDrives:
     def read(self, index: int, data: bytes | bytearray) -> DriveReport:
         """A DRVn_STATUS frame (E2E checked). Raises FrameError."""
         state, fault, _torque, _vel = self._unpack[index](data)
-        return DriveReport(
-            DriveState(state), int(fault), f"DRV{index + 1} FAULT ({fault_names(fault)})"
-        )
+        drive_state = _DRIVE_STATE.get(state)
+        if drive_state is None:
+            drive_state = DriveState(state)  # raises as before for a value no state has
+        # the text only for a FAULT: naming the bits costs more than the frame (200 per s)
+        detail = f"DRV{index + 1} FAULT ({fault_names(fault)})" if drive_state is _FAULT else ""
+        return DriveReport(drive_state, int(fault), detail)
 
     def request(self, index: int, mode: DriveMode) -> list[Frame]:
         return []
@@ -135,10 +138,11 @@ class OdriveDrives:
         """A Heartbeat: an axis error is FAULT, CLOSED_LOOP_CONTROL ARMED. Raises FrameError."""
         beat = odrive.parse_heartbeat(bytes(data))
         error = int(beat.axis_error)
-        names = odrive.AxisError(error).name or f"0x{error:x}"
-        detail = (
-            f"DRV{index + 1} (ODrive node {self.nodes[index]}) axis error 0x{error:x} ({names})"
-        )
+        detail = ""
+        if error:
+            names = odrive.AxisError(error).name or f"0x{error:x}"
+            node = self.nodes[index]
+            detail = f"DRV{index + 1} (ODrive node {node}) axis error 0x{error:x} ({names})"
         return DriveReport(odrive.drive_state(beat), error, detail)
 
     def request(self, index: int, mode: DriveMode) -> list[Frame]:
@@ -164,6 +168,8 @@ def drive_profile(drive: DriveConfig, codec: Codec, rx: Receiver) -> DriveProfil
 
 
 _WIRE_MODE = {mode: int(mode) for mode in DriveMode}  # the packers want plain ints
+_DRIVE_STATE = {int(s): s for s in DriveState}  # DriveState(v) costs ~1 us, a dict ~50 ns
+_FAULT = DriveState.FAULT
 
 
 class DriveLink:

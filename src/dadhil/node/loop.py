@@ -241,20 +241,28 @@ class ControlLoop:
         period = sup.period
         spin = self.options.spin_s
         expect = -math.inf  # when the next ENC_POS is due (shell clock)
+        # on_timer does nothing before deadline(), so both run only from the due time
+        # known last: a kernel cycle can only move it later (its reading is newer), and
+        # after any other event it is asked again (-inf: now).
+        due = -math.inf
         idle = False
         while True:
             now = clock()
             if self._stop is not None:
                 name, self._stop = self._stop, None
                 emit(sup.on_signal(now, name))
+                due = -math.inf
             elif sup.awaiting_encoder and peer_alive is not None and not peer_alive():
                 emit(sup.on_peer_exit(now, "the emulator process exited before its first frame"))
-            out = sup.on_timer(now, bus_idle=idle)
-            if out is not NOTHING:
-                emit(out)
-            if sup.done:
-                return True
-            wait = sup.deadline() - now
+                due = -math.inf
+            if now >= due:
+                out = sup.on_timer(now, bus_idle=idle)
+                if out is not NOTHING:
+                    emit(out)
+                if sup.done:
+                    return True
+                due = sup.deadline()
+            wait = due - now
             if sup.awaiting_encoder:
                 wait = min(wait, 0.05)  # look after the peer meanwhile
             wait = max(0.0, wait)
@@ -278,12 +286,15 @@ class ControlLoop:
                     if recorder is not None:
                         recorder.received_frame(fid, data, ts)
                     self._emit_kernel(kernel, rx, ts)
+                    if not kernel.active:  # a send failed: SAFE took the state back
+                        due = -math.inf
                     continue
             out = sup.on_frame(rx, fid, data, bus_time)
             if recorder is not None:  # before what it caused: the file is in causal order
                 recorder.received_frame(fid, data, ts)
             if out is not NOTHING:
                 emit(out, rx, ts)
+            due = -math.inf
 
     def _emit_kernel(self, kernel: CycleKernel, rx: float, bus_ts: float) -> None:
         """The commands and the record of a cycle the kernel ran (its buffer holds them)."""
