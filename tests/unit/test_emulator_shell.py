@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -200,3 +201,36 @@ def test_a_signal_during_a_short_wait_never_hangs_the_frame_source():
     )
     assert res.returncode == 0, res.stderr
     assert int(res.stdout) > 100  # it did wait, many times
+
+
+@pytest.mark.parametrize("fifo", [True, False])
+def test_under_fifo_every_period_sleeps_even_when_the_spin_fills_it(fifo):
+    """A spin of 99.9 % of the period leaves no time to sleep before it: under SCHED_FIFO
+    (as the shell reports it) each period still blocks in the kernel once (docs/design.md
+    §5.4), counted as the loop thread's voluntary context switches; without FIFO it need not."""
+    bus = can.Bus(interface="virtual", channel=f"fifo-sleep-{fifo}")
+    emulator = Emulator(
+        load_scenario("paper"), CODEC, bus, duration_s=0.2, release="start", spin_s=0.999e-3
+    )
+    if fifo:  # the label the shell sets once granted; this thread stays SCHED_OTHER
+        emulator.scheduling = Scheduling("SCHED_FIFO", 45, False, (0,))
+    switches: list[tuple[int, EmulatorSummary]] = []
+
+    def run() -> None:
+        before = resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw
+        summary = emulator.run()
+        switches.append((resource.getrusage(resource.RUSAGE_THREAD).ru_nvcsw - before, summary))
+
+    runner = threading.Thread(target=run)
+    runner.start()
+    runner.join(30)
+    bus.shutdown()
+    ((n, summary),) = switches
+    assert summary.realtime is not None
+    # The periods the loop ran (a host stall skips some: they have no loop of their own).
+    periods = round(0.2 / emulator.rig.period) - summary.realtime.skipped_periods
+    assert periods > 20  # or this test checks nothing
+    if fifo:
+        assert n >= periods
+    else:
+        assert n < periods / 2  # or this test checks nothing: the spin alone never sleeps
