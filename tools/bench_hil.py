@@ -5,7 +5,9 @@ Three runs of `dadhil hil` on a private unixcan bus, realtime timing:
 1. 1 kHz for --long-s seconds (default 60): latency p50/p99 (encoder frame
    received -> both commands handed to the bus), missed cycles, jitter; once
    with the default unixcan receive (spin 100 us, then sleep) and once with the
-   controller spinning through the whole period (a core busy), side by side.
+   controller spinning through the whole period (a core busy, at normal
+   priority: under SCHED_FIFO, both nodes' default, a loop must sleep every
+   period), side by side.
 2. The `paper` scenario (10 s) at 1 kHz: tracking metrics beside the offline
    simulation of the same scenario, and their ratio.
 3. 2 kHz for 10 s (the bus limit at 1 Mbit/s is near 3 kHz).
@@ -75,6 +77,9 @@ def hil(
         duration_s=duration,
         encoder_timeout_ms=timeout_ms,
         bus_kwargs={} if spin_us is None else {"busy_poll_us": spin_us},
+        # A spin through the whole period never sleeps: at normal priority only (a FIFO
+        # loop must sleep every period, docs/design.md §5.4).
+        rt_priority=0 if spin_us is not None and spin_us > 0.5e6 / (rate or 1000.0) else None,
         monitor=monitor,
         monitor_stderr=screen,
         record=record or RecordOptions(),

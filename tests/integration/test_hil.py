@@ -20,6 +20,7 @@ from privileges import fifo_permitted, memory_lock_permitted, needs_fifo, unpriv
 from dadhil.app.hil import HilOptions, run_hil
 from dadhil.app.sim import simulate
 from dadhil.config import load_scenario
+from dadhil.errors import DadhilError
 from dadhil.protocol.codec import Codec
 from dadhil.protocol.encoder import quantize
 from dadhil.protocol.values import DriveFault, DriveState
@@ -372,3 +373,9 @@ def test_hil_where_fifo_is_refused_runs_on_with_one_warning(tmp_path, rt):
     for node in (summary["scheduling"], summary["emulator"]["scheduling"]):
         assert node["policy"] == "SCHED_OTHER" and not node["memory_locked"]
     assert summary["phase"] == "STOPPED" and summary["cycles"] > 0
+
+
+def test_run_hil_refuses_a_fifo_spin_that_never_sleeps_before_anything_starts(tmp_path):
+    spin = HilOptions(scenario=load_scenario("paper"), bus_kwargs={"busy_poll_us": 900.0})
+    with pytest.raises(DadhilError, match=r"--spin-us 900: with SCHED_FIFO .* at most 50%"):
+        run_hil(spin)

@@ -375,20 +375,10 @@ def _check_run_args(args: argparse.Namespace) -> None:
         raise DadhilError("--spin-us applies to -i unixcan only")
 
 
-FIFO_SPIN_SHARE = 0.5
-"""Under SCHED_FIFO the controller's ``--spin-us`` is at most this share of the period:
-the spin in ``recv`` then ends before the next encoder frame and the loop blocks in the
-kernel once per period (a FIFO loop that never blocks takes its CPU from the host)."""
-
-
 def _check_spin(args: argparse.Namespace, scenario: Scenario) -> None:
-    limit_us = FIFO_SPIN_SHARE * scenario.period_s * 1e6
-    if args.spin_us is not None and args.rt_priority != 0 and args.spin_us > limit_us:
-        raise DadhilError(
-            f"--spin-us {args.spin_us:g}: with SCHED_FIFO (the default) at most "
-            f"{FIFO_SPIN_SHARE:.0%} of the period ({limit_us:g} us), so that the loop sleeps "
-            "in every period; --rt-priority 0 to spin longer at normal priority"
-        )
+    from dadhil.node.loop import check_fifo_spin
+
+    check_fifo_spin(args.spin_us, args.rt_priority, scenario.period_s)
 
 
 def cmd_hil(args: argparse.Namespace) -> int:

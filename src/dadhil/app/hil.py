@@ -37,7 +37,7 @@ from dadhil.app.recording import RecordOptions, open_recorder
 from dadhil.bus.shell import die_with_parent, open_bus
 from dadhil.config import Scenario, dump_scenario
 from dadhil.errors import DadhilError
-from dadhil.node.loop import LoopOptions, run_controller
+from dadhil.node.loop import LoopOptions, check_fifo_spin, run_controller
 from dadhil.node.records import CycleLog, LoopSummary
 from dadhil.node.supervisor import Supervisor
 from dadhil.protocol.codec import Codec
@@ -289,6 +289,7 @@ def run_hil(opts: HilOptions, codec: Codec | None = None) -> HilResult:
     process loads its own).
     """
     scenario = opts.scenario
+    check_fifo_spin(opts.bus_kwargs.get("busy_poll_us"), opts.rt_priority, scenario.period_s)
     timeout_ms: float | None
     if opts.encoder_timeout_ms is not None:
         timeout_ms, why = opts.encoder_timeout_ms, "as given"

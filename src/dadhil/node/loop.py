@@ -117,6 +117,23 @@ def encoder_timeout_periods(timeout_ms: float | None, period_s: float, timing: s
     return 3.0 if timing == "realtime" else 10.0 / period_s
 
 
+FIFO_SPIN_SHARE = 0.5
+"""Under SCHED_FIFO the controller's unixcan spin (``--spin-us``, ``busy_poll_us``) is at
+most this share of the period: the spin in ``recv`` then ends before the next encoder
+frame and the loop blocks in the kernel once per period (docs/design.md §5.4)."""
+
+
+def check_fifo_spin(spin_us: float | None, rt_priority: int | None, period_s: float) -> None:
+    """Refuse a spin that would keep a SCHED_FIFO loop from sleeping in every period."""
+    limit_us = FIFO_SPIN_SHARE * period_s * 1e6
+    if spin_us is not None and rt_priority != 0 and spin_us > limit_us:
+        raise DadhilError(
+            f"--spin-us {spin_us:g}: with SCHED_FIFO (the default) at most "
+            f"{FIFO_SPIN_SHARE:.0%} of the period ({limit_us:g} us), so that the loop sleeps "
+            "in every period; --rt-priority 0 to spin longer at normal priority"
+        )
+
+
 class ControlLoop:
     """One controller on one bus; :meth:`run` returns the :class:`LoopSummary`."""
 
