@@ -143,6 +143,7 @@ from dadhil.app.check_passive import (
 )
 from dadhil.app.cmdline import command_main, with_rig_bus
 from dadhil.app.verdict import Verdict, overall, render, to_json
+from dadhil.bus.realtime import apply_realtime
 from dadhil.bus.shell import open_bus
 from dadhil.config import Scenario, load_scenario
 from dadhil.errors import ConfigError
@@ -192,12 +193,21 @@ def cmd_check(args: argparse.Namespace) -> int:
 
             signal.signal(signal.SIGINT, on_signal)
             signal.signal(signal.SIGTERM, on_signal)
-            result = run_jog(session, scenario, limits)
+            # The jog commands the drives as the controller does: with a run's real-time
+            # settings (the emulator has them too), given back at its end.
+            granted = apply_realtime(None, None)
+            for warning in granted.warnings:
+                log.warning("warning: %s", warning)
+            try:
+                result = run_jog(session, scenario, limits)
+            finally:
+                granted.restore()
             items += judge_jog(result, scenario, limits)
             extra["jog"] = dataclasses.asdict(result) | {
                 "torque_limit_nm": limits.torque_nm,
                 "envelope_rad": limits.envelope_rad,
                 "preload_holds": {f"{k:g}": v for k, v in result.preload_holds.items()},
+                "scheduling": granted.scheduling.to_dict(),
             }
     finally:
         for sig, handler in previous.items():
