@@ -97,8 +97,8 @@ def test_bad_scenario_value_is_one_line(tmp_path):
         (("hil", "--rate", "5"), "--rate 5.0: out of range"),
         (("hil", "--fault", "bogus:x=1"), "unknown kind 'bogus'"),
         (("hil", "-i", "unixcan"), "give both -i and -c"),
-        # Under SCHED_FIFO (the default) a spin past half the period would never sleep.
-        (("hil", "--spin-us", "600"), "--spin-us 600: with SCHED_FIFO (the default) at most 50%"),
+        # Under SCHED_FIFO (the default) a busy-poll window past half the period is refused.
+        (("hil", "--spin-us", "600"), "--spin-us 600: with SCHED_FIFO (the default) the busy"),
         (("hil", "--rate", "500", "--spin-us", "1001"), "at most 50% of the period (1000 us)"),
         (("run", "-i", "nosuchif", "-c", "x"), "cannot open CAN bus -i nosuchif -c x"),
         (("emulate", "--scenario", "nosuch"), "unknown scenario 'nosuch'"),

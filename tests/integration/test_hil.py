@@ -377,5 +377,5 @@ def test_hil_where_fifo_is_refused_runs_on_with_one_warning(tmp_path, rt):
 
 def test_run_hil_refuses_a_fifo_spin_that_never_sleeps_before_anything_starts(tmp_path):
     spin = HilOptions(scenario=load_scenario("paper"), bus_kwargs={"busy_poll_us": 900.0})
-    with pytest.raises(DadhilError, match=r"--spin-us 900: with SCHED_FIFO .* at most 50%"):
+    with pytest.raises(DadhilError, match=r"--spin-us 900: with SCHED_FIFO .* at most 50% of"):
         run_hil(spin)

@@ -409,6 +409,7 @@ def cmd_hil(args: argparse.Namespace) -> int:
         channel=args.channel,
         bitrate=args.bitrate,
         bus_kwargs=_controller_bus_kwargs(args),
+        spin_us=args.spin_us,
         monitor=_wants_monitor(args),
         rt_priority=args.rt_priority,
         cpu=args.cpu,

@@ -290,7 +290,8 @@ def run_hil(opts: HilOptions, codec: Codec | None = None) -> HilResult:
     process loads its own).
     """
     scenario = opts.scenario
-    check_fifo_spin(opts.bus_kwargs.get("busy_poll_us"), opts.rt_priority, scenario.period_s)
+    spin_us = opts.bus_kwargs.get("busy_poll_us") if opts.spin_us is None else opts.spin_us
+    check_fifo_spin(spin_us, opts.rt_priority, scenario.period_s)
     timeout_ms: float | None
     if opts.encoder_timeout_ms is not None:
         timeout_ms, why = opts.encoder_timeout_ms, "as given"

@@ -132,13 +132,18 @@ frame and the loop blocks in the kernel once per period (docs/design.md §5.4)."
 
 
 def check_fifo_spin(spin_us: float | None, rt_priority: int | None, period_s: float) -> None:
-    """Refuse a spin that would keep a SCHED_FIFO loop from sleeping in every period."""
+    """Refuse a spin that would keep a SCHED_FIFO loop from sleeping in every period.
+
+    The loop busy-polls from ``spin_us`` before the next ENC_POS is due to ``spin_us``
+    after it: that window, twice ``spin_us``, may take at most FIFO_SPIN_SHARE of the period.
+    """
     limit_us = FIFO_SPIN_SHARE * period_s * 1e6
-    if spin_us is not None and rt_priority != 0 and spin_us > limit_us:
+    if spin_us is not None and rt_priority != 0 and 2.0 * spin_us > limit_us:
         raise DadhilError(
-            f"--spin-us {spin_us:g}: with SCHED_FIFO (the default) at most "
-            f"{FIFO_SPIN_SHARE:.0%} of the period ({limit_us:g} us), so that the loop sleeps "
-            "in every period; --rt-priority 0 to spin longer at normal priority"
+            f"--spin-us {spin_us:g}: with SCHED_FIFO (the default) the busy-poll window "
+            f"(twice --spin-us) is at most {FIFO_SPIN_SHARE:.0%} of the period "
+            f"({limit_us:g} us), so that the loop sleeps in every period; --rt-priority 0 "
+            "to spin longer at normal priority"
         )
 
 
