@@ -40,6 +40,8 @@ from collections.abc import Callable
 
 import can
 
+from dadhil.bus.port import EXTENDED, frame_port
+from dadhil.bus.port import Frame as PortFrame
 from dadhil.bus.realtime import Scheduling
 from dadhil.bus.shell import lower_timer_slack
 from dadhil.bus.timing import summary_us
@@ -64,11 +66,15 @@ off, leaving the host its share (docs/design.md §5.4). Only an overloaded perio
 
 
 class _FrameSource:
-    """Frames from the bus with microsecond waits, woken early by a signal.
+    """Frames from the bus as ``(id, data, timestamp)`` with microsecond waits, woken
+    early by a signal.
 
-    With ``bus.fileno()`` (unixcan, socketcan, ...) it waits in ``select()`` on
-    the bus and on the signal wake-up pipe; without one, a reader thread feeds
-    a queue (waits then poll the stop flag every 100 ms).
+    With ``bus.fileno()`` (unixcan, socketcan, ...) it reads the bus's
+    :class:`~dadhil.bus.port.FramePort` (no ``can.Message``) and waits in
+    ``select()`` on the bus and on the signal wake-up pipe; without one, a reader
+    thread feeds a queue (waits then poll the stop flag every 100 ms). Error and
+    remote frames never come out; an extended frame's ID carries
+    :data:`~dadhil.bus.port.EXTENDED`.
     """
 
     def __init__(self, bus: can.BusABC, wake_fd: int) -> None:
@@ -82,9 +88,10 @@ class _FrameSource:
         # queue.Queue, not SimpleQueue: CPython 3.11's SimpleQueue.get(timeout) waits
         # forever when a signal handler runs past its deadline (a SIGTERM during a
         # sub-millisecond wait hung a run; tools-free check in test_emulator_shell).
-        self._queue: queue.Queue[can.Message] | None = None
-        self._pending: can.Message | None = None
+        self._queue: queue.Queue[PortFrame] | None = None
+        self._pending: PortFrame | None = None
         self._closed = False
+        self._recv = frame_port(bus).recv_frame
         if fd < 0:
             self._queue = queue.Queue()
             self._thread = threading.Thread(target=self._reader, name="can-reader", daemon=True)
@@ -94,13 +101,13 @@ class _FrameSource:
         assert self._queue is not None
         while not self._closed:
             try:
-                msg = self._bus.recv(0.1)
+                frame = self._recv(0.1)
             except can.CanError:
                 if self._closed:
                     return
                 continue
-            if msg is not None:
-                self._queue.put(msg)
+            if frame is not None:
+                self._queue.put(frame)
 
     def wait(self, timeout: float | None) -> None:
         """Return when a frame may be ready, a signal came, or ``timeout`` passed."""
@@ -121,13 +128,13 @@ class _FrameSource:
             return bool(select.select([self._fd], [], [], 0)[0])
         return self._pending is not None or not self._queue.empty()
 
-    def poll(self) -> can.Message | None:
+    def poll(self) -> PortFrame | None:
         """The next frame if one is waiting, else None (never blocks)."""
         if self._queue is None:
-            return self._bus.recv(0)
+            return self._recv(0)
         if self._pending is not None:
-            msg, self._pending = self._pending, None
-            return msg
+            frame, self._pending = self._pending, None
+            return frame
         try:
             return self._queue.get_nowait()
         except queue.Empty:
@@ -213,6 +220,7 @@ class Emulator:
             send_timeout_s = 0.0 if timing == "realtime" else 5.0
         self.send_timeout_s = send_timeout_s
         self.source = _FrameSource(bus, wake_fd)
+        self._send_frame = frame_port(bus).send_frame
         self._stop = False
         self.send_errors: dict[str, int] = {}
         self._send_error_logged: set[str] = set()
@@ -234,22 +242,11 @@ class Emulator:
     # ------------------------------------------------------------ I/O helpers
 
     def _send(self, frames: list[Frame]) -> None:
-        if frames:
-            self._send_messages(self._messages(frames))
-
-    @staticmethod
-    def _messages(frames: list[Frame]) -> list[tuple[Frame, can.Message]]:
-        return [
-            (f, can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
-            for f in frames
-        ]
-
-    def _send_messages(self, messages: list[tuple[Frame, can.Message]]) -> None:
-        bus = self.bus
+        send = self._send_frame
         timeout = self.send_timeout_s
-        for frame, msg in messages:
+        for frame in frames:
             try:
-                bus.send(msg, timeout=timeout)
+                send(frame.arbitration_id, frame.data, timeout)
             except can.CanError as exc:
                 name = self.rig.name_of(frame.arbitration_id)
                 self.send_errors[name] = self.send_errors.get(name, 0) + 1
@@ -270,8 +267,8 @@ class Emulator:
             lines.clear()
 
     @staticmethod
-    def _usable(msg: can.Message) -> bool:
-        return not (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id)
+    def _usable(frame: PortFrame) -> bool:
+        return not frame[0] & EXTENDED  # the port gives no error or remote frames
 
     # ------------------------------------------------------------ runs
 
@@ -324,13 +321,14 @@ class Emulator:
         """
         source, usable, rig = self.source, self._usable, self.rig
         while not self._stop and (done is None or not done()):
-            msg = source.poll()
-            if msg is None:
+            frame = source.poll()
+            if frame is None:
                 source.wait(None)
                 continue
-            if usable(msg):
-                rig.receive(msg.arbitration_id, msg.data)
-                if done is None and rig.receives(msg.arbitration_id):
+            if usable(frame):
+                fid, data, _ts = frame
+                rig.receive(fid, data)
+                if done is None and rig.receives(fid):
                     return
 
     def _run_lockstep(self) -> None:
@@ -377,12 +375,12 @@ class Emulator:
 
         def drain(limit_j: int) -> None:
             while True:
-                msg = source.poll()
-                if msg is None:
+                frame = source.poll()
+                if frame is None:
                     return
                 now = monotonic()
                 arrival = now
-                stamp = msg.timestamp
+                fid, data, stamp = frame
                 if stamp:
                     on_wire = stamp - (time.time() - now)
                     if now - 0.05 <= on_wire <= now + 1e-3:
@@ -390,8 +388,8 @@ class Emulator:
                 # It acts from the first sub-step boundary at or after its arrival.
                 j_arrival = min(max(math.ceil((arrival - t0) / dt - 1e-6), rig.j), limit_j)
                 self._send(rig.advance_to(j_arrival))
-                if self._usable(msg):
-                    rig.receive(msg.arbitration_id, msg.data)
+                if not fid & EXTENDED:
+                    rig.receive(fid, data)
 
         while not self._stop:
             if rig.j >= self.duration_j:
@@ -423,7 +421,7 @@ class Emulator:
                 if source.ready():
                     drain(boundary_j)
             self._send(rig.advance_to(boundary_j))
-            messages = self._messages(rig.boundary())
+            messages = rig.boundary()
             while (now := monotonic()) < deadline:
                 pass
             if now - deadline >= period:
@@ -431,10 +429,10 @@ class Emulator:
                 # moved on, and sent now the sample would carry a bus time a stall
                 # later than its state (a reading the controller could only call a
                 # jump). It is withdrawn, never sent: the period counts as skipped.
-                rig.withdraw([frame for frame, _ in messages])
+                rig.withdraw(messages)
                 self.skipped_periods += 1
             else:
-                self._send_messages(messages)
+                self._send(messages)
             lag = now - deadline
             if len(lags) < _MAX_LAG_SAMPLES:
                 lags.append(lag)

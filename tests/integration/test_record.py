@@ -162,11 +162,17 @@ def test_rerun_of_a_bad_file_is_one_line_exit_2(
     assert message.lower() in lines[0].lower()
 
 
-def _rewrite_in_small_chunks(src: Path, dst: Path, *, chunk_size: int) -> None:
+def _rewrite_in_small_chunks(src: Path, dst: Path, *, chunk_size: int) -> int:
     """``src`` written again by ``mcap.writer.Writer``: its attachments and metadata
-    first, then its messages in file order, in chunks of ``chunk_size`` bytes."""
+    first, then its messages in file order, in chunks of ``chunk_size`` bytes.
+
+    Returns the size the file had once half of its messages were added (a chunk
+    boundary among the messages, whatever the attachments and the order weigh)."""
     from mcap.writer import Writer
 
+    with src.open("rb") as f_in:
+        total = sum(1 for _ in make_reader(f_in).iter_messages(log_time_order=False))
+    half = 0
     with src.open("rb") as f_in, dst.open("wb") as f_out:
         reader = make_reader(f_in)
         writer = Writer(f_out, chunk_size=chunk_size)
@@ -197,7 +203,11 @@ def _rewrite_in_small_chunks(src: Path, dst: Path, *, chunk_size: int) -> None:
                 message.publish_time,
                 message.sequence,
             )
+            total -= 2
+            if total <= 0 and not half:
+                half = f_out.tell()
         writer.finish()
+    return half
 
 
 def test_rerun_of_a_cut_recording_says_what_it_read(
@@ -210,13 +220,16 @@ def test_rerun_of_a_cut_recording_says_what_it_read(
     run one chunk holds depends on the host's speed (on a fast one, a single chunk
     held every control cycle, and a cut kept none). The file is first written again
     by the ``mcap`` package's own writer in chunks of 8 kB, in its recorded order,
-    so the cut at two thirds falls among the control cycles on any host."""
+    so that a cut after the chunks of half its messages falls among the control cycles
+    on any host (a cut at a share of the bytes did not: how much of the file the
+    attachments and the recorder's late cycle records take varies)."""
     mcap, summary = recorded
     rechunked = tmp_path / "rechunked.mcap"
-    _rewrite_in_small_chunks(mcap, rechunked, chunk_size=8192)
+    half = _rewrite_in_small_chunks(mcap, rechunked, chunk_size=8192)
     data = rechunked.read_bytes()
+    assert 0 < half < len(data)
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) * 2 // 3])
+    cut.write_bytes(data[: half + 100])  # into the next chunk: the last one is incomplete
     out = tmp_path / "rerun.json"
     res = dadhil("rerun", str(cut), "--json", str(out))
     assert res.returncode == 0, res.stderr

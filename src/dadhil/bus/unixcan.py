@@ -43,36 +43,21 @@ sender arrive in order. A peer that leaves removes its socket file (also at
 interpreter exit without ``shutdown()``); the socket of a process that died is
 removed by the next sender.
 
-Latency. ``recv`` polls the socket for ``busy_poll_us`` (default 100 us) before
-it sleeps, because waking a sleeping process costs tens of microseconds on a
-virtual machine: a frame that arrives within that window is seen at once. On a
-2-core VM a python-can round trip between two processes takes ~20-35 us at the
-median this way and ~80-130 us without polling (``tools/bench_transport.py``).
-The price is up to ``busy_poll_us`` of CPU time per wait that finds no frame;
-pass ``busy_poll_us=0`` where CPU matters more than latency. A node's hot path uses
-:meth:`UnixCanBus.frame_port` instead (:mod:`dadhil.bus.port`): no ``can.Message``,
-and a spin only from the instant the caller expects its frame (``spin_from``), not
-after every wake-up; ``busy_poll_us`` is ``recv``'s alone.
+Latency. ``recv`` polls the socket for ``busy_poll_us`` (default 100 us) before it
+sleeps (waking a sleeping process costs tens of microseconds on a VM): a python-can
+round trip takes ~20-35 us at the median so and ~80-130 us without
+(``tools/bench_transport.py``), for up to ``busy_poll_us`` of CPU per empty wait. A
+node's hot path uses :meth:`UnixCanBus.frame_port` instead (:mod:`dadhil.bus.port`:
+no ``can.Message``, a spin only from the instant its frame is expected).
 
-Security. The base directory (``base_dir`` argument, else ``$DADHIL_UNIXCAN_DIR``,
-else ``$XDG_RUNTIME_DIR/dadhil-unixcan``, else ``/tmp/dadhil-unixcan-<uid>``)
-must be owned by the user and not writable by group or others; channel
-directories are created mode 0700 and refused if group or others have any
-access; sockets are mode 0600. Symbolic links are never followed: a base or
-channel directory that is a link is refused (checked with ``lstat`` before
-anything is created in it, so a link planted in a shared ``/tmp`` cannot choose
-where the channel directory goes; the base's parent directories are taken as
-given), and a ``*.sock`` entry of the channel directory that is a link is not
-sent to (``stats.links_ignored`` counts them at the last scan). Other users
-cannot change those directories once checked: ``/tmp`` is sticky, and ours are
-writable by us only. There is no network listener. Channel names are 1 to 64
-characters of ``[A-Za-z0-9_.-]`` starting with a letter, digit or ``_``.
+Security. The base directory must be the user's and not writable by others, channel
+directories are mode 0700, sockets 0600, symbolic links are never followed (a
+``*.sock`` link is not sent to: ``stats.links_ignored``), and there is no network
+listener: :mod:`dadhil.bus.unixchannel` holds those rules and the channel names.
 
-Bus load. Each frame is costed with :mod:`dadhil.bus.busload` (worst-case bit
-stuffing, IFS included) at ``bitrate`` (default 1 Mbit/s) and, for CAN FD with
-bit-rate switch, ``data_bitrate``; :attr:`UnixCanBus.stats` and
-:meth:`UnixCanBus.bus_load` report the traffic this instance saw (counters are
-not locked against concurrent receivers: read from one thread for exact counts).
+Bus load. Each frame is costed with :mod:`dadhil.bus.busload` at ``bitrate`` (and
+``data_bitrate`` for FD with BRS); :attr:`UnixCanBus.stats` and :meth:`UnixCanBus.bus_load`
+report what this instance saw (read them from one thread for exact counts).
 
 Limits: one host, one user; no arbitration (frames are not reordered by ID and
 there is no bus-off or error-passive state), no ACK or retransmission, and the
@@ -119,6 +104,23 @@ from dadhil.bus.unixchannel import (
     unlink_if_owner,
     validate_channel,
 )
+from dadhil.bus.unixwire import (
+    CAN_EFF_FLAG,
+    CAN_EFF_MASK,
+    CAN_ERR_FLAG,
+    CAN_RTR_FLAG,
+    CAN_SFF_MASK,
+    CANFD_BRS,
+    CANFD_ESI,
+    CLASSIC_SIZE,
+    FD_SIZE,
+    FRAME_HEAD,
+    HEADER_SIZE,
+    MAGIC,
+    VERSION,
+    WIRE,
+    encode,
+)
 
 __all__ = [
     "DEFAULT_BUSY_POLL_US",
@@ -143,27 +145,6 @@ Delivery = Literal["drop", "reliable"]
 
 _MAX_SUN_PATH = 107  # sizeof(sun_path) minus the terminating NUL
 _BUF_BYTES = 4 * 1024 * 1024  # capped by net.core.{w,r}mem_max
-
-# SocketCAN constants (linux/can.h)
-_CAN_EFF_FLAG = 0x80000000
-_CAN_RTR_FLAG = 0x40000000
-_CAN_ERR_FLAG = 0x20000000
-_CAN_SFF_MASK = 0x000007FF
-_CAN_EFF_MASK = 0x1FFFFFFF
-_CANFD_BRS = 0x01
-_CANFD_ESI = 0x02
-_CANFD_FDF = 0x04
-
-_MAGIC = b"uC"
-_VERSION = 1
-# header: magic, version, reserved, sender id, sequence, timestamp;
-# then can_frame / canfd_frame head: can_id, len, flags (__pad), __res0, len8_dlc/__res1
-_WIRE = struct.Struct("=2sBBIQdIBBBB")
-_HEADER_SIZE = 24
-_CLASSIC_SIZE = _HEADER_SIZE + 16
-_FD_SIZE = _HEADER_SIZE + 72
-_ZEROS = bytes(64)
-_FD_PADDED = [can.util.dlc2len(can.util.len2dlc(length)) for length in range(65)]
 
 
 @dataclass(frozen=True)
@@ -382,11 +363,11 @@ class UnixCanBus(can.BusABC):
         if cost is None:
             bits = frame_bits(
                 length,
-                extended=bool(can_id & _CAN_EFF_FLAG),
+                extended=bool(can_id & CAN_EFF_FLAG),
                 fd=is_fd,
-                bitrate_switch=bool(flags & _CANFD_BRS),
-                remote=bool(can_id & _CAN_RTR_FLAG),
-                error=bool(can_id & _CAN_ERR_FLAG),
+                bitrate_switch=bool(flags & CANFD_BRS),
+                remote=bool(can_id & CAN_RTR_FLAG),
+                error=bool(can_id & CAN_ERR_FLAG),
             )
             cost = (bits.total, bits.duration(self.bitrate, self.data_bitrate))
             self._costs[key] = cost
@@ -407,44 +388,8 @@ class UnixCanBus(can.BusABC):
         self, msg: can.Message, seq: int, timestamp: float
     ) -> tuple[bytes, tuple[int, float]]:
         """The datagram for ``msg`` and its cost (bits, bus seconds)."""
-        can_id = msg.arbitration_id
-        if msg.is_extended_id or msg.is_error_frame:
-            if not 0 <= can_id <= _CAN_EFF_MASK:
-                raise UnixCanOperationError(f"unixcan: 29-bit ID out of range: {can_id:#x}")
-            if msg.is_extended_id:
-                can_id |= _CAN_EFF_FLAG
-        elif not 0 <= can_id <= _CAN_SFF_MASK:
-            raise UnixCanOperationError(
-                f"unixcan: 11-bit ID out of range: {can_id:#x} (set is_extended_id=True?)"
-            )
-        if msg.is_remote_frame:
-            can_id |= _CAN_RTR_FLAG
-        if msg.is_error_frame:
-            can_id |= _CAN_ERR_FLAG
-        data = msg.data
-        n = len(data)
-        if msg.is_fd:
-            if not self.fd:
-                raise UnixCanOperationError("unixcan: CAN FD frame on a bus opened without fd=True")
-            if n > 64:
-                raise UnixCanOperationError(f"unixcan: CAN FD payload of {n} bytes (max 64)")
-            length = _FD_PADDED[n]
-            flags = _CANFD_FDF
-            if msg.bitrate_switch:
-                flags |= _CANFD_BRS
-            if msg.error_state_indicator:
-                flags |= _CANFD_ESI
-            pad = 64 - n
-        else:
-            if n > 8:
-                raise UnixCanOperationError(f"unixcan: classic CAN payload of {n} bytes (max 8)")
-            length = min(msg.dlc, 8) if msg.is_remote_frame else n
-            flags = 0
-            pad = 8 - n
-        head = _WIRE.pack(
-            _MAGIC, _VERSION, 0, self._id, seq, timestamp, can_id, length, flags, 0, 0
-        )
-        return head + bytes(data) + _ZEROS[:pad], self._cost(can_id, length, flags, msg.is_fd)
+        datagram, can_id, length, flags = encode(msg, self._id, seq, timestamp, fd=self.fd)
+        return datagram, self._cost(can_id, length, flags, msg.is_fd)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send ``msg`` to every instance on the channel.
@@ -567,7 +512,7 @@ class UnixCanBus(can.BusABC):
         self._check_open()
         datagram: bytes | None
         try:
-            datagram = self._sock.recv(_FD_SIZE + 1, socket.MSG_DONTWAIT)
+            datagram = self._sock.recv(FD_SIZE + 1, socket.MSG_DONTWAIT)
         except BlockingIOError:
             datagram = self._wait_recv(timeout)
         except OSError as exc:
@@ -591,7 +536,7 @@ class UnixCanBus(can.BusABC):
             recv = sock.recv
             while time.perf_counter() < end:
                 try:
-                    return recv(_FD_SIZE + 1, socket.MSG_DONTWAIT)
+                    return recv(FD_SIZE + 1, socket.MSG_DONTWAIT)
                 except BlockingIOError:
                     pass
                 except OSError as exc:
@@ -600,7 +545,7 @@ class UnixCanBus(can.BusABC):
                 timeout -= time.perf_counter() - start
         if timeout is None:
             try:
-                datagram = sock.recv(_FD_SIZE + 1)  # blocking socket: sleeps in the kernel
+                datagram = sock.recv(FD_SIZE + 1)  # blocking socket: sleeps in the kernel
             except OSError as exc:
                 self._raise_recv_error(exc)
             return datagram
@@ -615,7 +560,7 @@ class UnixCanBus(can.BusABC):
             if not poller.poll(remaining * 1000.0):
                 return None
             try:
-                return sock.recv(_FD_SIZE + 1, socket.MSG_DONTWAIT)
+                return sock.recv(FD_SIZE + 1, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 continue  # another thread took it
             except OSError as exc:
@@ -632,17 +577,17 @@ class UnixCanBus(can.BusABC):
         """Check and count one datagram: ``(can_id, length, flags, timestamp, is_fd, own)``,
         or None for a malformed one (counted)."""
         size = len(datagram)
-        if size == _CLASSIC_SIZE:
+        if size == CLASSIC_SIZE:
             is_fd = False
-        elif size == _FD_SIZE:
+        elif size == FD_SIZE:
             is_fd = True
         else:
             self._malformed_datagram(f"{size} bytes")
             return None
-        magic, version, _, sender, seq, timestamp, can_id, length, flags, _, _ = _WIRE.unpack_from(
+        magic, version, _, sender, seq, timestamp, can_id, length, flags, _, _ = WIRE.unpack_from(
             datagram
         )
-        if magic != _MAGIC or version != _VERSION:
+        if magic != MAGIC or version != VERSION:
             self._malformed_datagram(f"magic {magic!r} version {version}")
             return None
         if length > (64 if is_fd else 8):
@@ -665,22 +610,22 @@ class UnixCanBus(can.BusABC):
         if accepted is None:
             return None
         can_id, length, flags, timestamp, is_fd, own = accepted
-        extended = bool(can_id & _CAN_EFF_FLAG)
-        error = bool(can_id & _CAN_ERR_FLAG)
-        remote = bool(can_id & _CAN_RTR_FLAG)
+        extended = bool(can_id & CAN_EFF_FLAG)
+        error = bool(can_id & CAN_ERR_FLAG)
+        remote = bool(can_id & CAN_RTR_FLAG)
         return can.Message(
             timestamp=timestamp,
-            arbitration_id=can_id & (_CAN_EFF_MASK if extended or error else _CAN_SFF_MASK),
+            arbitration_id=can_id & (CAN_EFF_MASK if extended or error else CAN_SFF_MASK),
             is_extended_id=extended,
             is_remote_frame=remote,
             is_error_frame=error,
             channel=self.channel_name,
             dlc=length,
-            data=None if remote else datagram[_HEADER_SIZE + 8 : _HEADER_SIZE + 8 + length],
+            data=None if remote else datagram[HEADER_SIZE + 8 : HEADER_SIZE + 8 + length],
             is_fd=is_fd,
             is_rx=not own,
-            bitrate_switch=bool(flags & _CANFD_BRS),
-            error_state_indicator=bool(flags & _CANFD_ESI),
+            bitrate_switch=bool(flags & CANFD_BRS),
+            error_state_indicator=bool(flags & CANFD_ESI),
             check=False,
         )
 
@@ -768,9 +713,6 @@ class UnixCanBus(can.BusABC):
         return [{"interface": "unixcan", "channel": name} for name in names]
 
 
-_FRAME_HEAD = struct.Struct("=2sBBIQdIB3x8s")  # a classic frame's whole datagram
-
-
 class UnixCanPort:
     """:class:`~dadhil.bus.port.FramePort` of a unixcan bus: the hot path without ``can.Message``.
 
@@ -808,7 +750,7 @@ class UnixCanPort:
         passes = self._filter.passes
         for _ in range(SKIP_LIMIT):
             try:
-                datagram = recv(_FD_SIZE + 1, socket.MSG_DONTWAIT)
+                datagram = recv(FD_SIZE + 1, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 return None
             if not datagram and bus._closed:  # shutdown() from another thread
@@ -817,20 +759,20 @@ class UnixCanPort:
             if accepted is None:
                 continue
             can_id, length, _, timestamp, _, _ = accepted
-            if can_id & (_CAN_RTR_FLAG | _CAN_ERR_FLAG):
+            if can_id & (CAN_RTR_FLAG | CAN_ERR_FLAG):
                 continue
-            if can_id & _CAN_EFF_FLAG:
-                ident = can_id & (_CAN_EFF_FLAG | _CAN_EFF_MASK)
+            if can_id & CAN_EFF_FLAG:
+                ident = can_id & (CAN_EFF_FLAG | CAN_EFF_MASK)
             else:
-                ident = can_id & _CAN_SFF_MASK
+                ident = can_id & CAN_SFF_MASK
             if passes(ident):
-                return ident, datagram[_HEADER_SIZE + 8 : _HEADER_SIZE + 8 + length], timestamp
+                return ident, datagram[HEADER_SIZE + 8 : HEADER_SIZE + 8 + length], timestamp
         return None
 
     def send_frame(self, arbitration_id: int, data: bytes, timeout: float | None = None) -> None:
         """See :meth:`dadhil.bus.port.FramePort.send_frame`."""
         n = len(data)
-        if not 0 <= arbitration_id <= _CAN_SFF_MASK:
+        if not 0 <= arbitration_id <= CAN_SFF_MASK:
             raise UnixCanOperationError(f"unixcan: 11-bit ID out of range: {arbitration_id:#x}")
         if n > 8:
             raise UnixCanOperationError(f"unixcan: classic CAN payload of {n} bytes (max 8)")
@@ -841,9 +783,9 @@ class UnixCanPort:
             if bus._closed:
                 bus._check_open()
             bus._seq = seq = (bus._seq + 1) & 0xFFFFFFFFFFFFFFFF
-            datagram = _FRAME_HEAD.pack(
-                _MAGIC,
-                _VERSION,
+            datagram = FRAME_HEAD.pack(
+                MAGIC,
+                VERSION,
                 0,
                 bus._id,
                 seq,
