@@ -212,6 +212,8 @@ class _RxEntry(NamedTuple):
     reset: Callable[[], None]
     clear_counts: Callable[[], None]
     convert: Callable[[Values], Any]
+    get_last: Callable[[], Any]
+    set_last: Callable[[Any], None]
 
 
 def _make_converter(
@@ -259,9 +261,13 @@ class Receiver:
         self._dispatch: dict[int, tuple[str, Callable[[Any], Values]]] = {}
         self._convert: dict[str, Callable[[Values], Any]] = {}
         for spec in specs:
-            unpack, counts, reset, clear = generated.unpacker(spec.frame_id, max_counter_jump)
+            unpack, counts, reset, clear, get_last, set_last = generated.unpacker(
+                spec.frame_id, max_counter_jump
+            )
             convert = _make_converter(spec, CONTRACT.get(spec.name))
-            self._entries[spec.name] = _RxEntry(spec, unpack, counts, reset, clear, convert)
+            self._entries[spec.name] = _RxEntry(
+                spec, unpack, counts, reset, clear, convert, get_last, set_last
+            )
             self._dispatch[spec.frame_id] = (spec.name, unpack)
             self._convert[spec.name] = convert
         self._known_ids = dict(known_ids)
@@ -334,6 +340,17 @@ class Receiver:
         entries = self._entries.values() if message_name is None else [self._entry(message_name)]
         for entry in entries:
             entry.reset()
+
+    def e2e_state(self, message_name: str) -> Any:
+        """The E2E state of one message: its last accepted counter (-1: none yet; a dict
+        by source for a per-source message). With :meth:`restore_e2e_state`, the state
+        moves to another implementation of the same checks and back (the emulator's
+        compiled kernel, :mod:`firmware_sim.kernel`)."""
+        return self._entry(message_name).get_last()
+
+    def restore_e2e_state(self, message_name: str, state: Any) -> None:
+        """Set the E2E state of one message, as :meth:`e2e_state` returned it."""
+        self._entry(message_name).set_last(state)
 
     def clear_stats(self) -> None:
         for entry in self._entries.values():

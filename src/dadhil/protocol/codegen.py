@@ -69,9 +69,10 @@ __all__ = [
     "load",
     "main",
     "module_source",
+    "raw_bounds",
 ]
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 """Raised when the generated text changes meaning (the file name follows the text anyway)."""
 
 CACHE_ENV = "DADHIL_CODEC_CACHE"
@@ -87,8 +88,12 @@ Unpacker = tuple[
     Callable[[], tuple[int, ...]],
     Callable[[], None],
     Callable[[], None],
+    Callable[[], Any],
+    Callable[[Any], None],
 ]
-"""``(unpack(data) -> values, counts(), reset(), clear_counts())`` of one receiver."""
+"""``(unpack(data) -> values, counts(), reset(), clear_counts(), get_last(), set_last(v))``
+of one receiver; ``get_last``/``set_last`` hand its E2E state over (the last accepted
+counter, -1: none yet; a dict by source for a per-source message)."""
 
 
 # ---------------------------------------------------------------- source text (pure)
@@ -183,7 +188,7 @@ def _physical(sig: SignalSpec, raw: str) -> str:
     return f"{text} + {sig.offset!r}" if sig.offset else text
 
 
-def _raw_bounds(sig: SignalSpec) -> tuple[int, int]:
+def raw_bounds(sig: SignalSpec) -> tuple[int, int]:
     """The raw values whose physical value is inside the signal's DBC range."""
     a = (sig.minimum - sig.offset) / sig.scale
     b = (sig.maximum - sig.offset) / sig.scale
@@ -299,7 +304,7 @@ def _unpacker_source(
     for field_name in spec.fields:
         sig = spec.signals[field_name]
         raw = raw_of.get(field_name) or _raw_from_data(sig)
-        lo, hi = _raw_bounds(sig)
+        lo, hi = raw_bounds(sig)
         if lo > sig.raw_min or hi < sig.raw_max:
             var = f"q{len(range_checks) // 4}"
             range_checks += [
@@ -334,9 +339,13 @@ def _unpacker_source(
             "    lasts = {}  # last accepted counter by source",
         )
         reset_body = ["        lasts.clear()"]
+        get_body = ["        return dict(lasts)"]
+        set_body = ["        lasts.clear()", "        lasts.update(value)"]
     else:
         store, state_init = "last = c", "    last = -1  # last accepted counter, -1: none yet"
         reset_body = ["        nonlocal last", "        last = -1"]
+        get_body = ["        return last"]
+        set_body = ["        nonlocal last", "        last = value"]
     check += [
         "        if last >= 0:",
         "            d = (c - last) & 15",
@@ -380,7 +389,13 @@ def _unpacker_source(
         "        nonlocal n_ok, n_dlc, n_crc, n_stale, n_jump, n_value",
         "        n_ok = n_dlc = n_crc = n_stale = n_jump = n_value = 0",
         "",
-        "    return unpack, counts, reset, clear_counts",
+        "    def get_last():",
+        *get_body,
+        "",
+        "    def set_last(value):",
+        *set_body,
+        "",
+        "    return unpack, counts, reset, clear_counts, get_last, set_last",
     ]
 
 
@@ -414,7 +429,8 @@ def module_source(dbc: CheckedDbc) -> str:
         '"""Pack and unpack functions of one dadhil DBC (see dadhil.protocol.codegen).',
         "",
         "PACKERS[frame_id](out_of_range) -> (pack, get_counter, set_counter);",
-        "UNPACKERS[frame_id](max_jump) -> (unpack, counts, reset, clear_counts).",
+        "UNPACKERS[frame_id](max_jump) -> (unpack, counts, reset, clear_counts, get_last,",
+        "set_last).",
         '"""',
         "",
         "import struct",
