@@ -1,4 +1,4 @@
-"""The rig's common period compiled: a numba kernel over state arrays (docs/design.md §5.3).
+"""The rig's common period compiled: a numba kernel over state arrays (docs/design.md §5.5).
 
 What it is for
     :class:`~firmware_sim.rig.Rig` is the reference: clear Python, every case.
