@@ -50,6 +50,8 @@ def test_lockstep_hil_matches_offline_simulation():
     # The controller's CPU per RUNNING cycle, the emulator's per period (>0: or unmeasured).
     loop, emulator = res.summary.loop, res.summary.emulator
     assert loop.cpu_per_cycle_us is not None and 0 < loop.cpu_per_cycle_us < 1e5
+    # The compiled cycle ran all but the reference's own (the heartbeat's, the first).
+    assert loop.kernel_cycles is not None and loop.kernel_cycles >= 0.95 * n
     assert emulator is not None and emulator.cpu_per_period_us is not None
     assert emulator.cpu_per_period_us > 0
     assert emulator.scheduling is not None and emulator.scheduling.policy == "SCHED_OTHER"

@@ -220,6 +220,9 @@ def _host_rows(table: Table, summary: dict[str, Any]) -> None:
     for node, part, key, per in nodes:
         if part.get(key) is not None:
             table.add_row(escape(f"{node} CPU per {per} [us]"), f"{part[key]:.0f}", "")
+        if node == "controller" and part.get("kernel_cycles") is not None:
+            cycles = part.get("cycles") or 0
+            table.add_row("compiled cycles", f"{part['kernel_cycles']} of {cycles}", "")
         sched = part.get("scheduling")
         if sched:
             granted = Scheduling(

@@ -530,6 +530,7 @@ class ControlLoop:
             bus=bus_description(self.bus),
             scheduling=self.scheduling,
             cpu_per_cycle_us=self._cpu_per_cycle_us(),
+            kernel_cycles=None if sup.kernel is None else sup.kernel.cycles,
         )
 
     def _tracking(self, k: np.ndarray, counts: np.ndarray) -> dict[str, Any]:

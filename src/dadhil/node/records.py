@@ -132,6 +132,8 @@ class LoopSummary:
     scheduling: Scheduling | None = None  # what the host granted the loop (None: not asked)
     # The loop thread's CPU time over its RUNNING cycles, per cycle (None: none ran).
     cpu_per_cycle_us: float | None = None
+    # RUNNING cycles the compiled kernel ran (dadhil.node.kernel; None: no kernel)
+    kernel_cycles: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         skip = ("metrics", "timing", "recording", "scheduling")
