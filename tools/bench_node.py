@@ -10,7 +10,7 @@ cycles, so start-up (imports, the design, numba's cache, arming) cancels out:
   cycle; the busy-poll is off in both trees (``busy_poll_us=0``, and ``spin_us=0``
   where the tree has it), so this is the cycle's own work: receive, decide, send, record.
 * ``emulator_cpu_per_period_us``: the emulator's own CPU figure (its summary's
-  ``cpu_s``) per plant period.
+  ``cpu_s``) per plant period, its spin before each deadline off too (``--spin-us 0``).
 
 Runs on older trees too (``tools/bench_against.py --rev 2e1dc39 --bench bench_node.py
 --this-scripts``). Prints the host factor beside every figure.
@@ -55,6 +55,7 @@ def one_run(duration_s: float) -> tuple[float, int, float, float]:
         duration_s=duration_s,
         encoder_timeout_ms=25.0,
         bus_kwargs={"busy_poll_us": 0},
+        emulator_args=("--spin-us", "0"),
         **extra,
     )
     for _attempt in range(3):  # a run a host stall ended SAFE says nothing of the cycle
