@@ -9,6 +9,8 @@ cycles, so start-up (imports, the design, numba's cache, arming) cancels out:
 * ``node_cpu_per_cycle_us``: this thread's CPU time (``time.thread_time``) per RUNNING
   cycle; the busy-poll is off in both trees (``busy_poll_us=0``, and ``spin_us=0``
   where the tree has it), so this is the cycle's own work: receive, decide, send, record.
+* ``wake_floor_us``: one blocking ``select`` woken by a peer's datagram, the least a
+  cycle that sleeps until its frame costs on this host (each node has one per cycle).
 * ``emulator_cpu_per_period_us``: the emulator's own CPU figure (its summary's
   ``cpu_s``) per plant period, its spin before each deadline off too (``--spin-us 0``).
 
@@ -42,6 +44,39 @@ def _host_factor() -> float:
         exec(_LOOP, {})
         best = min(best, time.perf_counter() - t0)
     return best / 0.06
+
+
+def wake_floor_us(n: int = 2000) -> float:
+    """Thread CPU of one blocking wait that a peer process's datagram ends (1 kHz).
+
+    The least a node's cycle costs on this host when it sleeps until its frame: on a
+    VM the wake-up itself (the timer, the scheduler, an inter-processor interrupt)
+    is tens of microseconds of CPU that no code of ours can save.
+    """
+    import os
+    import select
+    import socket
+
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    pid = os.fork()
+    if pid == 0:  # the peer: one datagram a millisecond
+        for _ in range(n + 10):
+            time.sleep(0.001)
+            b.send(b"12345678")
+        os._exit(0)
+    try:
+        for _ in range(10):  # settle
+            select.select([a], [], [], 1.0)
+            a.recv(64)
+        cpu0 = time.thread_time()
+        for _ in range(n):
+            select.select([a], [], [], 1.0)
+            a.recv(64)
+        return (time.thread_time() - cpu0) / n * 1e6
+    finally:
+        os.waitpid(pid, 0)
+        a.close()
+        b.close()
 
 
 def one_run(duration_s: float) -> tuple[float, int, float, float]:
@@ -89,13 +124,16 @@ def main() -> None:
         c2, n2, e2, _w2 = one_run(args.short_s + args.long_s)
         node.append((c2 - c1) / max(1, n2 - n1) * 1e6)
         emulator.append((e2 - e1) / (args.long_s / period_s) * 1e6)
+    floor = wake_floor_us()
     report = {
         "host_factor": factor,
+        "wake_floor_us": floor,
         "host_factor_after": _host_factor(),
         "node_cpu_per_cycle_us": statistics.median(node),
         "emulator_cpu_per_period_us": statistics.median(emulator),
     }
     print(
+        f"one blocking wait woken by a frame  {floor:7.1f} us (the floor of a cycle here)\n"
         f"controller node CPU per RUNNING cycle {report['node_cpu_per_cycle_us']:7.1f} us\n"
         f"emulator CPU per 1 kHz period       {report['emulator_cpu_per_period_us']:7.1f} us\n"
         f"host factor {factor:.2f}x before, {report['host_factor_after']:.2f}x after "
