@@ -4,8 +4,9 @@ Three runs of `dadhil hil` on a private unixcan bus, realtime timing:
 
 1. 1 kHz for --long-s seconds (default 60): latency p50/p99 (encoder frame
    received -> both commands handed to the bus), missed cycles, jitter; once
-   with the default unixcan receive (spin 100 us, then sleep) and once with the
-   controller spinning through the whole period (a core busy, at normal
+   with the default busy-poll (100 us either side of the moment the next ENC_POS
+   is due, blocking otherwise) and once with the controller spinning through the
+   whole period (--spin-us 500: a core busy, at normal
    priority: under SCHED_FIFO, both nodes' default, a loop must sleep every
    period), side by side.
 2. The `paper` scenario (10 s) at 1 kHz: tracking metrics beside the offline
@@ -77,9 +78,10 @@ def hil(
         duration_s=duration,
         encoder_timeout_ms=timeout_ms,
         bus_kwargs={} if spin_us is None else {"busy_poll_us": spin_us},
+        spin_us=spin_us,
         # A spin through the whole period never sleeps: at normal priority only (a FIFO
         # loop must sleep every period, docs/design.md §5.4).
-        rt_priority=0 if spin_us is not None and spin_us > 0.5e6 / (rate or 1000.0) else None,
+        rt_priority=0 if spin_us is not None and 2 * spin_us > 0.5e6 / (rate or 1000.0) else None,
         monitor=monitor,
         monitor_stderr=screen,
         record=record or RecordOptions(),
@@ -124,8 +126,8 @@ def main() -> int:
     result: dict[str, Any] = {}
     print(f"1) {args.long_s:g} s at 1 kHz ...", flush=True)
     result["long_1khz"] = hil(args.scenario, args.long_s, 1000.0, tmo)
-    print(f"1b) {args.long_s:g} s at 1 kHz, controller spinning in recv (--spin-us 990) ...")
-    result["long_1khz_spin"] = hil(args.scenario, args.long_s, 1000.0, tmo, 990.0)
+    print(f"1b) {args.long_s:g} s at 1 kHz, controller spinning all period (--spin-us 500) ...")
+    result["long_1khz_spin"] = hil(args.scenario, args.long_s, 1000.0, tmo, 500.0)
     print("2) tracking at the scenario's rate, beside the offline simulation ...", flush=True)
     run = hil(args.scenario, None, None, tmo)
     sim = simulate(load_scenario(args.scenario)).metrics
