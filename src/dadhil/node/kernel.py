@@ -77,7 +77,6 @@ KERNEL_ENV = "DADHIL_KERNEL"
     I_WIRE2,
     I_STUCK_N,  # cycles of the stuck rule
     I_INNOV_N,  # cycles of the innovation rule
-    I_MAXJ,  # the receiver's max counter jump
     I_ENC_REG,  # CRC register after ENC_POS's data ID
     I_ENC_CRC,  # ENC_POS's CRC byte
     I_ENC_CNT,  # counter start bit, length
@@ -85,7 +84,7 @@ KERNEL_ENV = "DADHIL_KERNEL"
     I_ENC_NSIG,  # value signals of ENC_POS, rows below
     I_ENC_POS,  # which of them is the position
     I_ENC_SIG,  # rows of (start, length, signed, raw_lo, raw_hi), 4 at most
-) = range(20)
+) = range(19)
 I_CMD = I_ENC_SIG + 5 * 4  # per command message: reg, crc byte, counter start, counter length,
 # then (start, length, signed, may_saturate) of torque and of mode
 _CMD_I = 12
@@ -138,8 +137,7 @@ N_I = O_PACK + 2
     P_SC_ANGLE,
     P_SC_TRACK,
     P_SC_BIGU,
-    P_ENC_SCALE,  # the position's scale and offset (identity: 1, 0)
-) = range(26)
+) = range(25)
 P_L, P_A, P_B0, P_B1, P_KX, P_GW = 26, 30, 46, 50, 54, 56
 P_CMD = 60  # per command message: (min, max, scale, offset) of torque, then of mode
 (
@@ -511,7 +509,6 @@ class CycleKernel:
         I[I_WIRE2] = sup._wire_mode2
         I[I_STUCK_N] = check._stuck_cycles
         I[I_INNOV_N] = check._innovation_cycles
-        I[I_MAXJ] = sup.rx.max_counter_jump
         F[P_PERIOD] = sup.period
         F[P_BUS_RATE] = reading._bus_rate
         F[P_ON_TIME] = reading._on_time_s
@@ -730,7 +727,12 @@ def build_kernel(sup: Supervisor) -> CycleKernel | None:
     names = ["ENC_POS"] + (["DRV1_CMD", "DRV2_CMD"] if sup.profile != "odrive" else [])
     if not all(_signals_ok(dbc.messages[n]) for n in names):
         return None
-    if not dbc.messages["ENC_POS"].signals["Position"].is_identity:
+    enc = dbc.messages["ENC_POS"]
+    if not enc.signals["Position"].is_identity or len(enc.fields) > 4:
+        return None  # the layout holds four value signals, the position in counts
+    if sup.profile != "odrive" and any(
+        dbc.messages[n].fields != ("Torque", "Mode") for n in ("DRV1_CMD", "DRV2_CMD")
+    ):
         return None
     kernel = CycleKernel(sup)
     _warm_up(kernel)
