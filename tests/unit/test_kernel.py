@@ -239,3 +239,14 @@ def test_a_rare_event_while_the_kernel_runs_takes_the_reference_to_safe(
     assert got["phase"] is Phase.SAFE
     assert got["safe"].cause.value == cause
     assert got["kernel_cycles"] > 200, got
+
+
+def test_the_reference_alone_where_asked_or_where_the_kernel_does_not_apply(monkeypatch):
+    options = SupervisorOptions(duration_s=1.0)
+    paper = load_scenario("paper")
+    assert Supervisor(paper, options, codec=CODEC).kernel is not None
+    assert Supervisor(paper, options, codec=CODEC, use_kernel=False).kernel is None
+    motor = paper.with_drive(profile="odrive", angle_source="motor")
+    assert Supervisor(motor, options, codec=CODEC).kernel is None  # a motor-side reading
+    monkeypatch.setenv("DADHIL_KERNEL", "0")
+    assert Supervisor(paper, options, codec=CODEC).kernel is None
