@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchlib import host_factor
+
 from dadhil.config import load_scenario
 from dadhil.node.supervisor import Supervisor
 from dadhil.protocol.codec import Codec
@@ -74,26 +76,12 @@ def time_cycles(cycles: int, slots: bool) -> list[float]:
     return times
 
 
-_LOOP = compile("s = 0\nfor i in range(10**6):\n    s += i\n", "<host loop>", "exec")
-
-
-def _host_factor() -> float:
-    """As ``python -m dadhil.app.hostcal`` (which older trees lack): the 10^6-loop at
-    module level, the best of 3, over its 60 ms on a fast host."""
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
-        exec(_LOOP, {})
-        best = min(best, time.perf_counter() - t0)
-    return best / 0.06
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--cycles", type=int, default=20_000)
     parser.add_argument("--json", metavar="OUT.json")
     args = parser.parse_args()
-    report: dict[str, Any] = {"host_factor": _host_factor(), "cycles": args.cycles}
+    report: dict[str, Any] = {"host_factor": host_factor(), "cycles": args.cycles}
     for case, slots in (("lockstep", False), ("slots", True)):
         times = sorted(time_cycles(args.cycles, slots))
         figures = {

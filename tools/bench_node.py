@@ -30,20 +30,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchlib import host_factor
+
 from dadhil.app.hil import HilOptions, run_hil
 from dadhil.config import load_scenario
-
-_LOOP = compile("s = 0\nfor i in range(10**6):\n    s += i\n", "<host loop>", "exec")
-
-
-def _host_factor() -> float:
-    """The 10^6-loop at module level, best of 3, over its 60 ms on a fast host."""
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
-        exec(_LOOP, {})
-        best = min(best, time.perf_counter() - t0)
-    return best / 0.06
 
 
 def wake_floor_us(n: int = 2000) -> float:
@@ -115,7 +105,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument("--json", metavar="OUT.json")
     args = parser.parse_args()
-    factor = _host_factor()
+    factor = host_factor()
     node: list[float] = []
     emulator: list[float] = []
     period_s = load_scenario("paper").period_s
@@ -128,7 +118,7 @@ def main() -> None:
     report = {
         "host_factor": factor,
         "wake_floor_us": floor,
-        "host_factor_after": _host_factor(),
+        "host_factor_after": host_factor(),
         "node_cpu_per_cycle_us": statistics.median(node),
         "emulator_cpu_per_period_us": statistics.median(emulator),
     }

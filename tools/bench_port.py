@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+from benchlib import host_factor
 
 try:
     from dadhil.bus.port import frame_port
@@ -51,19 +52,6 @@ BATCH = 8
 """Frames in flight at once: below a Unix socket's queue of 11, so no send drops."""
 DATA = bytes(range(8))
 ID = 0x101
-
-_LOOP = compile("s = 0\nfor i in range(10**6):\n    s += i\n", "<host loop>", "exec")
-
-
-def host_factor() -> float:
-    """As ``python -m dadhil.app.hostcal`` (which older trees lack): the 10^6-loop at
-    module level, the best of 3, over its 60 ms on a fast host."""
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
-        exec(_LOOP, {})
-        best = min(best, time.perf_counter() - t0)
-    return best / 0.06
 
 
 def per_call_us(

@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from benchlib import host_factor
+
 from dadhil.config import load_scenario
 from dadhil.protocol.codec import Codec
 
@@ -60,25 +62,12 @@ def time_periods(periods: int, kernel: bool) -> float:
     return (time.perf_counter() - t0) / periods
 
 
-_LOOP = compile("s = 0\nfor i in range(10**6):\n    s += i\n", "<host loop>", "exec")
-
-
-def _host_factor() -> float:
-    """As ``python -m dadhil.app.hostcal`` (which older trees lack)."""
-    best = float("inf")
-    for _ in range(3):
-        t0 = time.perf_counter()
-        exec(_LOOP, {})
-        best = min(best, time.perf_counter() - t0)
-    return best / 0.06
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--periods", type=int, default=20_000)
     parser.add_argument("--json", metavar="OUT.json")
     args = parser.parse_args()
-    report: dict[str, Any] = {"host_factor": _host_factor(), "periods": args.periods}
+    report: dict[str, Any] = {"host_factor": host_factor(), "periods": args.periods}
     for case, kernel in (("kernel", True), ("reference", False)):
         report[f"{case}_us_per_period"] = time_periods(args.periods, kernel) * 1e6
         print(f"{case:9s} rig per period: {report[f'{case}_us_per_period']:.2f} us")

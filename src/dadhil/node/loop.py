@@ -337,33 +337,11 @@ class ControlLoop:
         if recorder is not None:
             recorder.sent(before, id1, d1)
             recorder.sent(wall, id2, d2)
-        sent = time.perf_counter()
-        lg = self.log
-        i = lg.n
-        if i < lg.capacity:
-            lg.sent[i] = sent
-            lg.done_wall[i] = time.time()
-            lg.rx[i] = rx
-            lg.sent_wall[i] = wall
-            lg.bus_ts[i] = bus_ts
-            lg.k[i] = k
-            lg.counts[i] = counts
-            (
-                lg.u[i],
-                lg.tau1[i],
-                lg.tau2[i],
-                lg.disturbance[i],
-                lg.r[i],
-                lg.theta_hat[i],
-                lg.speed[i],
-            ) = kernel.F[O_U : O_SPEED + 1].tolist()
-            lg.n = i + 1
-            lg.filled[0] = i + 1
+        record = (k, counts, *kernel.F[O_U : O_SPEED + 1].tolist())
+        self.log.add(time.perf_counter(), time.time(), rx, wall, bus_ts, record)
         if self.telemetry is not None and k % self._telemetry_cycles == 0:
             self.supervisor.publish()
-            u, tau1, tau2, d, r, theta, speed = kernel.F[O_U : O_SPEED + 1].tolist()
-            cycle = CycleRecord(k, counts, u, tau1, tau2, d, r, theta, speed)
-            self._telemetry(Output(None, (), cycle, ()))
+            self._telemetry(Output(None, (), CycleRecord(*record), ()))
 
     def _emit(self, out: Output, rx: float = 0.0, bus_ts: float = 0.0) -> None:
         """Send what the supervisor returned: commands first, then the other frames."""
@@ -387,29 +365,7 @@ class ControlLoop:
                     recorder.sent(wall, id2, data2)
                 cycle = out.cycle
                 if cycle is not None:
-                    # The cycle's record, inline (this is the loop's hot path).
-                    sent = time.perf_counter()
-                    lg = self.log
-                    i = lg.n
-                    if i < lg.capacity:
-                        lg.sent[i] = sent
-                        lg.done_wall[i] = time.time()
-                        lg.rx[i] = rx
-                        lg.sent_wall[i] = wall
-                        lg.bus_ts[i] = bus_ts
-                        (
-                            lg.k[i],
-                            lg.counts[i],
-                            lg.u[i],
-                            lg.tau1[i],
-                            lg.tau2[i],
-                            lg.disturbance[i],
-                            lg.r[i],
-                            lg.theta_hat[i],
-                            lg.speed[i],
-                        ) = cycle
-                        lg.n = i + 1
-                        lg.filled[0] = i + 1
+                    self.log.add(time.perf_counter(), time.time(), rx, wall, bus_ts, cycle)
                     if self.telemetry is not None and cycle.k % self._telemetry_cycles == 0:
                         self._telemetry(out)
             for frame in out.frames:

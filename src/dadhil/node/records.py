@@ -75,6 +75,39 @@ class CycleLog:
     def full(self) -> bool:
         return self.n >= self.capacity
 
+    def add(
+        self,
+        sent: float,
+        done_wall: float,
+        rx: float,
+        sent_wall: float,
+        bus_ts: float,
+        cycle: tuple[Any, ...],
+    ) -> None:
+        """One cycle's times and its :class:`~dadhil.node.events.CycleRecord` (or a tuple in
+        its order); a full log keeps what it has."""
+        i = self.n
+        if i >= self.capacity:
+            return
+        self.sent[i] = sent
+        self.done_wall[i] = done_wall
+        self.rx[i] = rx
+        self.sent_wall[i] = sent_wall
+        self.bus_ts[i] = bus_ts
+        (
+            self.k[i],
+            self.counts[i],
+            self.u[i],
+            self.tau1[i],
+            self.tau2[i],
+            self.disturbance[i],
+            self.r[i],
+            self.theta_hat[i],
+            self.speed[i],
+        ) = cycle
+        self.n = i + 1
+        self.filled[0] = i + 1
+
 
 @dataclass(frozen=True)
 class LoopTiming:
