@@ -40,7 +40,6 @@ from dadhil.protocol.values import ControllerState, DriveState, EstopReason, Nod
 from firmware_sim.drive import DriveFirmware, DriveTiming, Transition
 from firmware_sim.encoder import EncoderNode
 from firmware_sim.faults import EMULATOR_RECEIVES, EMULATOR_SENDS, FaultPlan, FrameFates
-from firmware_sim.kernel import RigKernel, kernel_enabled
 from firmware_sim.odrive import OdriveAxis, OdriveTiming, OdriveTransition
 from firmware_sim.plant import (
     P,
@@ -149,10 +148,6 @@ class Rig:
     plant gets the opposite of the torque it applies, as with swapped motor
     phases, while the drive reports its own torque and motor velocity in its
     own (wrong) sense (``dadhil check``'s sign test).
-
-    ``kernel``: run the common period compiled (:mod:`firmware_sim.kernel`, bit for
-    bit the same events; None: unless ``DADHIL_EMULATOR_KERNEL=0``; never with the
-    odrive profile). This class stays the reference and takes every rare event.
     """
 
     def __init__(
@@ -166,7 +161,6 @@ class Rig:
         miswired: tuple[int, ...] = (),
         profile: str = "dadhil",
         odrive_nodes: tuple[int, ...] = DEFAULT_ODRIVE_NODES,
-        kernel: bool | None = None,
     ) -> None:
         if release is None:
             release = default_release(profile)
@@ -176,7 +170,6 @@ class Rig:
             profile, release=release, odrive_nodes=odrive_nodes, faults=scenario.faults, codec=codec
         )
         self.profile = profile
-        self._codec = codec
         self.scenario = scenario
         self.lockstep = lockstep
         em = scenario.emulator
@@ -289,26 +282,6 @@ class Rig:
         self.sent: dict[str, int] = dict.fromkeys(sends, 0)
         self.ignored = 0
         self.rejections_logged: set[tuple[str, str]] = set()
-        use_kernel = kernel_enabled() if kernel is None else kernel
-        self._kernel = RigKernel(self) if use_kernel and not odrive else None
-
-    # ------------------------------------------------------------ for the kernel
-
-    def codec_spec(self, name: str) -> Any:
-        """The DBC layout of message ``name`` (:class:`~dadhil.protocol.dbc.MessageSpec`)."""
-        return self._codec.message(name)
-
-    def tx_id(self, name: str) -> int:
-        return self._codec.frame_id(name)
-
-    def e2e_timeout(self, name: str) -> float:
-        """Silence after which a received message's next frame is a first frame again."""
-        return self._e2e_timeout[name]
-
-    @property
-    def kernel_engaged(self) -> bool:
-        """Does the compiled kernel own the period state now (:mod:`firmware_sim.kernel`)?"""
-        return self._kernel is not None and self._kernel.engaged
 
     # ------------------------------------------------------------ clocks
 
@@ -346,14 +319,6 @@ class Rig:
         """
         if self.axes:
             return self._receive_odrive(frame_id, bytes(data))
-        kernel = self._kernel
-        if kernel is not None and kernel.engaged:
-            if frame_id in kernel.rx_ids:
-                done = kernel.receive(frame_id, data if type(data) is bytes else bytes(data))
-                if done is not None:
-                    return done
-            elif frame_id in self._rx_ids:  # ESTOP: the reference's
-                kernel.hand_over()
         name = self._rx_ids.get(frame_id)
         if name is None:
             self.ignored += 1
@@ -439,11 +404,6 @@ class Rig:
 
     def advance_to(self, j_target: int) -> list[Frame]:
         """Realtime: integrate to sub-step ``j_target``, stopping at every timer on the way."""
-        kernel = self._kernel
-        if kernel is not None and kernel.engaged:
-            frames = kernel.advance_to(j_target)
-            if frames is not None:
-                return frames
         out: list[Frame] = []
         self._run_timers(out)
         while self.j < j_target:
@@ -455,10 +415,6 @@ class Rig:
 
     def step_period(self) -> list[Frame]:
         """Lockstep: the pair is complete; advance one period and return the next frames."""
-        kernel = self._kernel
-        if kernel is not None and kernel.engaged and kernel.step():
-            self.pair[0] = self.pair[1] = False
-            return self.boundary()
         self._check_release()
         stepper = self.stepper
         if stepper is not None:
@@ -474,25 +430,14 @@ class Rig:
     def boundary(self) -> list[Frame]:
         """Frames of the encoder period that starts now; scenario events due now first."""
         s = self.scenario_time
-        kernel = self._kernel
         if self.j_release is not None:
             for line in self.plan.window_changes(s):
                 self.log_lines.append((logging.INFO, f"t={self.t:.4f} s {line}"))
             self.load = load_torque(self.scenario, s)
-            due = self.plan.drive_faults_due(s)
-            if due and kernel is not None:
-                kernel.hand_over()
-            for index, bit in due:
+            for index, bit in self.plan.drive_faults_due(s):
                 self._record(self.drives[index - 1].inject(self.t, bit))
             if self.plan.has_backlash_growth:
                 self.p[P.ALPHA] = self.plan.backlash_half_gap(self.alpha0, s)
-        if kernel is not None:
-            if not kernel.engaged and kernel.can_engage():
-                kernel.engage()
-            if kernel.engaged:
-                frames = kernel.boundary(s)
-                if frames is not None:
-                    return frames
         late: list[Frame] = []
         self._run_timers(late)
         out = self._sample(s)
@@ -501,8 +446,6 @@ class Rig:
 
     def next_send_j(self) -> int:
         """Sub-step at which a delayed frame (or an axis' cyclic frame) is due (realtime wakes)."""
-        if self._kernel is not None and self._kernel.engaged:
-            return NEVER_J  # engaged: no frame is held, and there are no axes
         held = self.fates.next_sent_j()
         nxt = NEVER_J if held is None else held
         for axis in self.axes:
@@ -684,8 +627,6 @@ class Rig:
         They are uncounted, and the latest frame of a message gives its alive
         counter back: no receiver saw it, so the next frame steps by one.
         """
-        if self._kernel is not None:
-            self._kernel.hand_over()
         for frame in reversed(frames):
             name = self._names[frame.arbitration_id]
             self.sent[name] -= 1
@@ -709,10 +650,6 @@ class Rig:
 
     def summary(self) -> RigCounts:
         """Counts of the run so far (frames, rejections, trips, faults, transitions)."""
-        accepted_here: dict[str, int] = {}
-        if self._kernel is not None:
-            self._kernel.disengage()
-            accepted_here = self._kernel.accepted
         stats = self.receiver.stats
         rejected = {
             name: Rejections(s.dlc, s.crc, s.stale, s.counter_jump)
@@ -722,10 +659,7 @@ class Rig:
             plant_time_s=self.t,
             released_at_s=None if self.j_release is None else self.j_release * self.dt,
             sent=dict(self.sent),
-            received={
-                name: s.accepted + accepted_here.get(name, 0)
-                for name, s in stats.per_message.items()
-            },
+            received={name: s.accepted for name, s in stats.per_message.items()},
             rejected=rejected,
             rejected_by_reason=Rejections(stats.dlc, stats.crc, stats.stale, stats.counter_jump),
             ignored_frames=self.ignored,

@@ -3,11 +3,11 @@
 The ``paper`` rig (``release="start"``: the plant integrates every period) is driven
 the way the realtime shell drives it: each period a command pair lands a few
 sub-steps in (``advance_to``, ``receive``), then ``advance_to`` the boundary and
-``boundary``; a heartbeat every 10 periods. Prints the mean cost per period for
-the compiled kernel (:mod:`firmware_sim.kernel`) and for the reference
-(``DADHIL_EMULATOR_KERNEL=0``), and the host factor; ``--json`` writes them. Runs
-on older trees too, which have no kernel (``tools/bench_against.py --bench
-"bench_rig.py ..."``): there only the reference is timed, as ``kernel``'s figure too.
+``boundary``; a heartbeat every 10 periods. Prints the mean cost per period, for a
+compiled kernel of the rig where the tree has one (``Rig(kernel=...)``) and for the
+reference, and the host factor; ``--json`` writes them. Where the tree has no kernel
+(main today, 2e1dc39) only the reference is timed, as ``kernel``'s figure too
+(``tools/bench_against.py --bench "bench_rig.py ..."``).
 
     python tools/bench_rig.py --periods 20000 --json out/bench_rig.json
 """

@@ -201,7 +201,6 @@ class LoopRecorder:
     # ------------------------------------------------------------ loop thread
 
     def received(self, msg: can.Message) -> None:
-        h = self._head
         flags = _RX
         if msg.is_extended_id:
             flags |= _EXT
@@ -209,50 +208,30 @@ class LoopRecorder:
             flags |= _ERR
         if msg.is_remote_frame:
             flags |= _RTR
-        _SLOT.pack_into(
-            self._ring,
-            _RING_HEADER + (h % self.queue_size) * _SLOT.size,
-            h,
-            msg.timestamp,
-            msg.arbitration_id,
-            flags,
-            msg.dlc,
-            bytes(msg.data[:8]),
-        )
-        self._head = h + 1
-        _HEAD.pack_into(self._ring, 0, h + 1)
+        self._put(msg.timestamp, msg.arbitration_id, flags, msg.dlc, bytes(msg.data[:8]))
 
     def received_frame(self, frame_id: int, data: bytes, timestamp: float) -> None:
         """A frame as a :class:`~dadhil.bus.port.FramePort` gives it (the loop's hot path)."""
-        h = self._head
-        flags = _RX
         if frame_id & EXTENDED:
-            flags |= _EXT
-            frame_id &= ~EXTENDED
-        _SLOT.pack_into(
-            self._ring,
-            _RING_HEADER + (h % self.queue_size) * _SLOT.size,
-            h,
-            timestamp,
-            frame_id,
-            flags,
-            len(data),
-            data[:8],
-        )
-        self._head = h + 1
-        _HEAD.pack_into(self._ring, 0, h + 1)
+            self._put(timestamp, frame_id & ~EXTENDED, _RX | _EXT, len(data), data[:8])
+        else:
+            self._put(timestamp, frame_id, _RX, len(data), data[:8])
 
     def sent(self, wall: float, frame_id: int, data: bytes) -> None:
+        self._put(wall, frame_id, 0, len(data), data[:8])
+
+    def _put(self, stamp: float, frame_id: int, flags: int, dlc: int, data: bytes) -> None:
+        """One frame into the ring the child reads (no allocation, no lock: one writer)."""
         h = self._head
         _SLOT.pack_into(
             self._ring,
             _RING_HEADER + (h % self.queue_size) * _SLOT.size,
             h,
-            wall,
+            stamp,
             frame_id,
-            0,
-            len(data),
-            data[:8],
+            flags,
+            dlc,
+            data,
         )
         self._head = h + 1
         _HEAD.pack_into(self._ring, 0, h + 1)
