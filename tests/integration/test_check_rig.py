@@ -117,6 +117,31 @@ def _run(
     return res, json.loads(out.read_text())
 
 
+STALL_S = 0.04
+"""An emulator send this late means the host stalled it for most of the drives' 50 ms
+command watchdog: plant time moved on without the commands queued meanwhile."""
+
+
+def _run_on_a_correct_rig(
+    rt: Any, base: str, tmp_path: Path, emu_args: list[str], args: list[str]
+) -> tuple[subprocess.CompletedProcess[str], dict]:
+    """:func:`_run`, once more when the first check failed and the emulator's own log shows
+    the host stalled it past :data:`STALL_S` (its latest send's lag): a drive watchdog
+    that trips then on a correct rig is the host's, not the check's. The second verdict
+    stands."""
+    for attempt in (1, 2):
+        sub = tmp_path / f"attempt{attempt}"
+        sub.mkdir()
+        emu_json = sub / "emulator.json"
+        res, report = _run(rt, base, sub, [*emu_args, "--json", str(emu_json)], args)
+        if res.returncode == 0 or attempt == 2 or not emu_json.exists():
+            break
+        lag = json.loads(emu_json.read_text()).get("realtime", {}).get("lag", {})
+        if (lag.get("max_us") or 0.0) < STALL_S * 1e6:
+            break
+    return res, report
+
+
 def _items(report: dict) -> dict[str, dict]:
     return {i["name"]: i for i in report["items"]}
 
@@ -132,7 +157,7 @@ def test_passive_on_a_correct_rig_passes(rt: Any, base: str, tmp_path: Path) -> 
 
 
 def test_jog_on_a_correct_rig_passes(rt: Any, base: str, tmp_path: Path) -> None:
-    res, report = _run(rt, base, tmp_path, ["--scenario", "paper"], JOG)
+    res, report = _run_on_a_correct_rig(rt, base, tmp_path, ["--scenario", "paper"], JOG)
     assert res.returncode == 0, res.stdout + res.stderr
     items = _items(report)
     for name in ("DRV1 sign", "DRV2 sign", "backlash gap", "preload"):
@@ -216,7 +241,9 @@ def test_odrive_axis_error_at_start_fails_naming_it(rt: Any, base: str, tmp_path
 
 
 def test_odrive_jog_on_a_correct_rig_passes(rt: Any, base: str, tmp_path: Path) -> None:
-    res, report = _run(rt, base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", *JOG])
+    res, report = _run_on_a_correct_rig(
+        rt, base, tmp_path, ODRIVE_EMU, ["--profile", "odrive", *JOG]
+    )
     assert res.returncode == 0, res.stdout + res.stderr
     items = _items(report)
     for name in ("DRV1 sign", "DRV2 sign", "backlash gap", "preload"):
