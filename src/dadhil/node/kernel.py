@@ -547,7 +547,7 @@ class CycleKernel:
         F[P_SC_TRACK] = check._tracking_limit
         F[P_SC_BIGU] = check._big_u
         enc = dbc.messages["ENC_POS"]
-        I[I_ENC_REG] = crc.crc8_update(crc.INIT, crc.data_id_bytes(enc.frame_id))
+        I[I_ENC_REG] = crc.data_id_register(enc.frame_id)
         I[I_ENC_CRC] = enc.crc_byte
         I[I_ENC_CNT] = enc.counter.start
         I[I_ENC_CNT_LEN] = enc.counter.length
@@ -567,7 +567,7 @@ class CycleKernel:
             for which, name in enumerate(("DRV1_CMD", "DRV2_CMD")):
                 spec = dbc.messages[name]
                 base = I_CMD + _CMD_I * which
-                I[base] = crc.crc8_update(crc.INIT, crc.data_id_bytes(spec.frame_id))
+                I[base] = crc.data_id_register(spec.frame_id)
                 I[base + 1] = spec.crc_byte
                 I[base + 2] = spec.counter.start
                 I[base + 3] = spec.counter.length

@@ -304,13 +304,17 @@ class ControlLoop:
             bus_time = ts if abs(rx + offset - ts) < BUS_TIME_TOLERANCE_S else None
             if fid == enc_id:
                 expect = rx + period
-                if kernel is not None and kernel.active and kernel.run(rx, data, bus_time):
-                    if recorder is not None:
-                        recorder.received_frame(fid, data, ts)
-                    self._emit_kernel(kernel, rx, ts)
-                    if not kernel.active:  # a send failed: SAFE took the state back
-                        due = -math.inf
-                    continue
+                if kernel is not None and kernel.active:
+                    if kernel.run(rx, data, bus_time):
+                        if recorder is not None:
+                            recorder.received_frame(fid, data, ts)
+                        self._emit_kernel(kernel, rx, ts)
+                        if not kernel.active:  # a send failed: SAFE took the state back
+                            due = -math.inf
+                        continue
+                    # Declined (nothing changed): the reference's turn, without the
+                    # supervisor asking the kernel about the same frame again.
+                    kernel.release()
             out = sup.on_frame(rx, fid, data, bus_time)
             if recorder is not None:  # before what it caused: the file is in causal order
                 recorder.received_frame(fid, data, ts)

@@ -112,7 +112,7 @@ def _crc_expression(
     bytes collapse into one lookup of a precomputed run table; the final XOR
     is folded into the last table. The run tables used go into ``zero_runs``.
     """
-    register = crc.crc8_update(crc.INIT, crc.data_id_bytes(frame_id))
+    register = crc.data_id_register(frame_id)
     ops: list[tuple[str, str | int]] = []
     for expr in byte_exprs:
         if expr is not None:

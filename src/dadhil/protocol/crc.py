@@ -77,6 +77,11 @@ def data_id_bytes(frame_id: int) -> bytes:
     return (frame_id & 0xFFFF).to_bytes(2, "little")
 
 
+def data_id_register(frame_id: int) -> int:
+    """The raw CRC register after a frame's data ID, where its payload bytes start."""
+    return crc8_update(INIT, data_id_bytes(frame_id))
+
+
 def e2e_crc(frame_id: int, payload: bytes | bytearray, crc_byte: int) -> int:
     """Return the E2E CRC of a frame.
 
@@ -85,7 +90,7 @@ def e2e_crc(frame_id: int, payload: bytes | bytearray, crc_byte: int) -> int:
         payload: the whole payload (DLC bytes), CRC byte included.
         crc_byte: index of the CRC byte in ``payload``; it is skipped.
     """
-    register = crc8_update(INIT, data_id_bytes(frame_id))
+    register = data_id_register(frame_id)
     register = crc8_update(register, payload[:crc_byte])
     register = crc8_update(register, payload[crc_byte + 1 :])
     return register ^ XOR_OUT
