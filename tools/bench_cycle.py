@@ -15,13 +15,11 @@ Runs on older trees too (``tools/bench_against.py --bench bench_cycle.py``).
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 import time
-from pathlib import Path
 from typing import Any
 
-from benchlib import host_factor
+from benchlib import host_factor, write_json
 
 from dadhil.config import load_scenario
 from dadhil.node.supervisor import Supervisor
@@ -95,9 +93,7 @@ def main() -> None:
             f"p90 {figures['p90_us']:.2f} us, mean {figures['mean_us']:.2f} us"
         )
     print(f"host factor {report['host_factor']:.2f}x (1.0 on a fast host)")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+    write_json(args.json, report)
 
 
 if __name__ == "__main__":

@@ -23,6 +23,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from benchlib import write_json
+
 CASES = {"1k30": (1000.0, 30.0), "2k10": (2000.0, 10.0), "1k10": (1000.0, 10.0)}
 
 
@@ -92,9 +94,7 @@ def main() -> None:
         f"host factor {report['host_factor_before']:.2f}x before, "
         f"{report['host_factor_after']:.2f}x after (1.0 on a fast host)"
     )
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+    write_json(args.json, report)
 
 
 if __name__ == "__main__":

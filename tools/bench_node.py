@@ -24,13 +24,11 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import time
-from pathlib import Path
 from typing import Any
 
-from benchlib import host_factor
+from benchlib import host_factor, write_json
 
 from dadhil.app.hil import HilOptions, run_hil
 from dadhil.config import load_scenario
@@ -129,9 +127,7 @@ def main() -> None:
         f"host factor {factor:.2f}x before, {report['host_factor_after']:.2f}x after "
         "(1.0 on a fast host)"
     )
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+    write_json(args.json, report)
 
 
 if __name__ == "__main__":

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import os
 import socket
 import statistics
@@ -37,11 +36,10 @@ import struct
 import tempfile
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import can
-from benchlib import host_factor
+from benchlib import host_factor, write_json
 
 try:
     from dadhil.bus.port import frame_port
@@ -195,9 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         gc.enable()
     report["host_factor_after"] = host_factor()
     _print(report, args.peers)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+    write_json(args.json, report)
     return 0
 
 

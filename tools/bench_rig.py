@@ -16,12 +16,10 @@ from __future__ import annotations
 
 import argparse
 import inspect
-import json
 import time
-from pathlib import Path
 from typing import Any
 
-from benchlib import host_factor
+from benchlib import host_factor, write_json
 
 from dadhil.config import load_scenario
 from dadhil.protocol.codec import Codec
@@ -72,9 +70,7 @@ def main() -> None:
         report[f"{case}_us_per_period"] = time_periods(args.periods, kernel) * 1e6
         print(f"{case:9s} rig per period: {report[f'{case}_us_per_period']:.2f} us")
     print(f"host factor {report['host_factor']:.2f}x (1.0 on a fast host)")
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2))
+    write_json(args.json, report)
 
 
 if __name__ == "__main__":

@@ -7,7 +7,10 @@ importing dadhil (the scripts run against older trees too, through
 
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
+from typing import Any
 
 _LOOP = compile("s = 0\nfor i in range(10**6):\n    s += i\n", "<host loop>", "exec")
 
@@ -21,3 +24,10 @@ def host_factor() -> float:
         exec(_LOOP, {})
         best = min(best, time.perf_counter() - t0)
     return best / 0.06
+
+
+def write_json(path: str | None, report: dict[str, Any]) -> None:
+    """``report`` as indented JSON at ``path`` (its directory made), if a path was given."""
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(report, indent=2))
